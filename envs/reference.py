@@ -1,0 +1,195 @@
+"""Plain numpy references of the world's kernels: sensor, map update, frontiers, planner, step.
+
+Written for clarity (loops where the JAX code vectorises); tests check that the JAX kernels agree
+with them, and the benchmark reports their speed as a ratio.
+"""
+import math
+
+import numpy as np
+
+from envs import floor as fl
+from envs.planner import BIG, FORWARD, LEFT, RIGHT
+from envs.sensor import EXPLORED, OBSTACLE, VISITED
+
+
+def raycast(cells, pose, hfov, n_rays, range_cells):
+    """Per-ray DDA; returns (list of seen cells per ray, list of hit cell or None)."""
+    M = cells.shape[0]
+    seen_all, hits = [], []
+    r0, c0, yaw = (float(v) for v in pose)
+    for theta in yaw + np.linspace(-hfov / 2, hfov / 2, n_rays):
+        dr, dc = math.sin(theta), math.cos(theta)
+        r, c = math.floor(r0), math.floor(c0)
+        sr, sc = (1 if dr >= 0 else -1), (1 if dc >= 0 else -1)
+        ir, ic = 1 / max(abs(dr), 1e-6), 1 / max(abs(dc), 1e-6)
+        tr = ((r + 1 - r0) if dr >= 0 else (r0 - r)) * ir
+        tc = ((c + 1 - c0) if dc >= 0 else (c0 - c)) * ic
+        t, seen, hit = 0.0, [], None
+        while t < range_cells:
+            if not (0 <= r < M and 0 <= c < M) or cells[r, c] & fl.BLOCKED:
+                hit = (r, c)
+                break
+            seen.append((r, c))
+            if tr < tc:
+                t, r, tr = tr, r + sr, tr + ir
+            else:
+                t, c, tc = tc, c + sc, tc + ic
+        seen_all.append(seen)
+        hits.append(hit)
+    return seen_all, hits
+
+
+def update_belief(belief, seen_all, hits):
+    M = belief.shape[0]
+    b = belief.copy()
+    for seen in seen_all:
+        for r, c in seen:
+            b[r, c] |= EXPLORED
+    for h in hits:
+        if h is not None and 0 <= h[0] < M and 0 <= h[1] < M:
+            b[h] |= EXPLORED | OBSTACLE
+    return b
+
+
+def frontier_edges(belief):
+    known = (belief & EXPLORED) > 0
+    free = known & ((belief & OBSTACLE) == 0)
+    h, w = belief.shape
+    out = np.zeros_like(free)
+    for r in range(h):
+        for c in range(w):
+            if free[r, c]:
+                for rr, cc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                    if 0 <= rr < h and 0 <= cc < w and not known[rr, cc]:
+                        out[r, c] = True
+    return out
+
+
+def goal_frontier_distance(belief, goal, d_max):
+    f = frontier_edges(belief)
+    g = np.floor(goal).astype(int)
+    rr, cc = np.nonzero(f)
+    if rr.size == 0:
+        return np.inf
+    d = np.sqrt((rr - g[0]) ** 2 + (cc - g[1]) ** 2).min()
+    return d if d <= d_max else np.inf
+
+
+def frontier_reward(d, d_min, d_max):
+    if d >= d_max:
+        return 0.0
+    return 0.05 / d if d >= d_min else 0.005
+
+
+def eikonal_update(u):
+    p = np.pad(u, 1, constant_values=BIG)
+    a = np.minimum(p[:-2, 1:-1], p[2:, 1:-1])
+    b = np.minimum(p[1:-1, :-2], p[1:-1, 2:])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    two = 0.5 * (a + b + np.sqrt(np.maximum(2.0 - (a - b) ** 2, 0.0)))
+    return np.where(hi - lo >= 1.0, lo + 1.0, two)
+
+
+def relax(u, blocked, source, iters):
+    for _ in range(iters):
+        u = np.where(blocked, BIG, np.minimum(source, eikonal_update(u)))
+    return u
+
+
+def soft_source(shape, goal, w):
+    r = np.arange(shape[0])[:, None] + 0.5
+    c = np.arange(shape[1])[None, :] + 0.5
+    d = np.sqrt((r - goal[0]) ** 2 + (c - goal[1]) ** 2)
+    return np.where(d < 0.5, 0.0, w * d)
+
+
+def crop(a, tl, size, fill):
+    out = np.full((size, size), fill, a.dtype)
+    h, w = a.shape
+    r0, c0 = max(tl[0], 0), max(tl[1], 0)
+    r1, c1 = min(tl[0] + size, h), min(tl[1] + size, w)
+    if r1 > r0 and c1 > c0:
+        out[r0 - tl[0]:r1 - tl[0], c0 - tl[1]:c1 - tl[1]] = a[r0:r1, c0:c1]
+    return out
+
+
+def coarse_blocked(obstacle, stride, offsets):
+    h, w = obstacle.shape
+    pooled = obstacle.reshape(h // stride, stride, w // stride, stride).any(axis=(1, 3))
+    return fl._shift_any(pooled, offsets)
+
+
+def lookup(field, r, c):
+    h, w = field.shape
+    r, c = math.floor(r), math.floor(c)
+    return field[r, c] if (0 <= r < h and 0 <= c < w) else BIG
+
+
+def follow(field, pos, yaw, ring, ring_angles, turn, tolerance=1e-3):
+    here = lookup(field, *pos)
+    vals = [lookup(field, pos[0] + o[0], pos[1] + o[1]) for o in ring]
+    k = int(np.argmin(vals))
+    if vals[k] >= here - tolerance:
+        return LEFT, True
+    d = ring_angles[k] - yaw
+    delta = math.atan2(math.sin(d), math.cos(d))
+    if abs(delta) <= turn:
+        return FORWARD, False
+    return (LEFT if delta > 0 else RIGHT), False
+
+
+class NumpyWorld:
+    """The world's step in numpy (no depth noise), mirroring envs.world.World on one floor."""
+
+    def __init__(self, world):
+        self.w = world
+        self.c = world.config
+        self.ring = np.asarray(world.ring, np.float64)
+        self.ring_angles = np.asarray(world.ring_angles, np.float64)
+
+    def sense(self, belief, cells, pose):
+        seen, hits = raycast(cells, pose, self.w.hfov, self.c.n_rays, self.w.range_cells)
+        b = update_belief(belief, seen, hits)
+        b[int(math.floor(pose[0])), int(math.floor(pose[1]))] |= VISITED
+        return b
+
+    def reset(self, cells, start, yaw):
+        pose = np.array([start[0] + 0.5, start[1] + 0.5, yaw])
+        belief = self.sense(np.zeros(cells.shape, np.uint8), cells, pose)
+        return dict(pose=pose, belief=belief, path_length=0.0, frame=0)
+
+    def step(self, s, cells, action):
+        c, w = self.c, self.w
+        L = c.L
+        tl = np.floor(s["pose"][:2]).astype(int) - L // 2
+        a = np.clip(np.asarray(action, np.float64), 0.0, L - 1e-3)
+        goal = tl + np.array([a[1], a[0]])
+        r_f = frontier_reward(goal_frontier_distance(s["belief"], goal, c.d_max), c.d_min, c.d_max)
+        explored0 = ((s["belief"] & EXPLORED) > 0).sum()
+        g = (goal - tl) / c.plan_stride
+        source = soft_source((w.P, w.P), g, c.plan_goal_weight)
+
+        def blocked_of(belief):
+            return coarse_blocked(crop((belief & OBSTACLE) > 0, tl, L, True), c.plan_stride,
+                                  w.plan_offsets)
+        field = np.where(blocked_of(s["belief"]), BIG, source)
+        pose, belief, plen = s["pose"].copy(), s["belief"], s["path_length"]
+        for _ in range(c.frames_per_goal):
+            field = relax(field, blocked_of(belief), source, c.plan_iters)
+            q = (pose[:2] - tl) / c.plan_stride
+            act, _ = follow(field, q, pose[2], self.ring, self.ring_angles, w.turn)
+            yaw = pose[2] + (w.turn if act == LEFT else -w.turn if act == RIGHT else 0.0)
+            yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+            target = pose[:2] + (w.forward_cells * np.array([math.sin(yaw), math.cos(yaw)])
+                                 if act == FORWARD else 0.0)
+            mid = 0.5 * (target + pose[:2])
+            ok = all(cells[int(math.floor(p[0])), int(math.floor(p[1]))] & fl.NAVIGABLE
+                     for p in (target, mid))
+            new = target if ok else pose[:2]
+            plen += float(np.linalg.norm(new - pose[:2])) * c.cell_size
+            pose = np.array([new[0], new[1], yaw])
+            belief = self.sense(belief, cells, pose)
+        explored = ((belief & EXPLORED) > 0).sum()
+        r_g = (explored - explored0) * c.cell_size ** 2 * c.area_scale
+        s = dict(pose=pose, belief=belief, path_length=plen, frame=s["frame"] + c.frames_per_goal)
+        return s, r_g + c.frontier_weight * r_f
