@@ -124,8 +124,10 @@ def make_floor(occupied, outside, start=None, *, M, resolution=CELL_SIZE, origin
     navigable, explorable = navigable_and_explorable(free_m, s, radius_cells)
     cells |= np.where(navigable, NAVIGABLE, 0).astype(np.uint8)
     cells |= np.where(explorable, EXPLORABLE, 0).astype(np.uint8)
-    ox = origin[0] - c0 * resolution
-    oy = origin[1] - r0 * resolution
+    # the padded map's cell (0, 0) lies (c0, r0) cells before the source's, in the map's frame
+    cy, sy = np.cos(origin[2]), np.sin(origin[2])
+    ox = origin[0] - (cy * c0 - sy * r0) * resolution
+    oy = origin[1] - (sy * c0 + cy * r0) * resolution
     return Floor(cells=cells, start=np.array(s, np.int32),
                  resolution=np.float32(resolution),
                  origin=np.array([ox, oy, origin[2]], np.float32))

@@ -9,7 +9,7 @@ In the world the field lives on a coarse planning window (the local map at decis
 ``stride`` cells pooled) and is warm-started: a few Jacobi sweeps per frame on the current known
 map, so it tracks obstacles as they are discovered and costs a fixed amount per frame. Known
 obstacles are dilated by the agent's radius; unknown space counts as free (it is what the agent
-explores). The goal is a soft source: every free cell starts at ``goal_weight`` x its straight-line
+explores); values that a new obstacle invalidates are raised back to their source at once. The goal is a soft source: every free cell starts at ``goal_weight`` x its straight-line
 distance to the goal, so before the wave arrives the agent heads straight for the goal, a goal
 in an obstacle or in unreachable space leads to the reachable cell nearest to it, and the
 planner can never hang: the field is finite and descending it always ends at a local minimum.
@@ -32,9 +32,15 @@ def eikonal_update(u):
 
 
 def relax(u, blocked, source, iters):
-    """``iters`` Jacobi sweeps of u = min(source, eikonal_update(u)) with blocked cells at BIG."""
+    """``iters`` Jacobi sweeps of u = min(source, eikonal_update(u)), blocked cells at BIG.
+
+    A cell whose neighbours no longer support its value (a path through it was cut by a newly
+    found obstacle) is raised straight back to its source value instead of creeping up one cell
+    per sweep, so the field stays an upper bound and the agent never waits in a stale pit.
+    """
     def body(_, u):
-        return jnp.where(blocked, BIG, jnp.minimum(source, eikonal_update(u)))
+        t = jnp.minimum(source, eikonal_update(u))
+        return jnp.where(blocked, BIG, jnp.where(t > u + 1e-3, source, t))
     return jax.lax.fori_loop(0, iters, body, u)
 
 

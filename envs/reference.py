@@ -92,7 +92,8 @@ def eikonal_update(u):
 
 def relax(u, blocked, source, iters):
     for _ in range(iters):
-        u = np.where(blocked, BIG, np.minimum(source, eikonal_update(u)))
+        t = np.minimum(source, eikonal_update(u))
+        u = np.where(blocked, BIG, np.where(t > u + 1e-3, source, t))
     return u
 
 
@@ -169,9 +170,11 @@ class NumpyWorld:
         g = (goal - tl) / c.plan_stride
         source = soft_source((w.P, w.P), g, c.plan_goal_weight)
 
+        bumped = np.zeros((w.P, w.P), bool)
+
         def blocked_of(belief):
             return coarse_blocked(crop((belief & OBSTACLE) > 0, tl, L, True), c.plan_stride,
-                                  w.plan_offsets)
+                                  w.plan_offsets) | bumped
         field = np.where(blocked_of(s["belief"]), BIG, source)
         pose, belief, plen = s["pose"].copy(), s["belief"], s["path_length"]
         for _ in range(c.frames_per_goal):
@@ -186,6 +189,10 @@ class NumpyWorld:
             ok = all(cells[int(math.floor(p[0])), int(math.floor(p[1]))] & fl.NAVIGABLE
                      for p in (target, mid))
             new = target if ok else pose[:2]
+            if act == FORWARD and not ok:
+                br, bc = np.floor((target - tl) / c.plan_stride).astype(int)
+                if 0 <= br < w.P and 0 <= bc < w.P:
+                    bumped[br, bc] = True
             plen += float(np.linalg.norm(new - pose[:2])) * c.cell_size
             pose = np.array([new[0], new[1], yaw])
             belief = self.sense(belief, cells, pose)

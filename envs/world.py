@@ -101,6 +101,7 @@ class EnvState:
     pose: jnp.ndarray         # float32 [3] (row, col) in cells, continuous; yaw (rad, +col towards +row)
     belief: jnp.ndarray       # uint8 [M, M] EXPLORED | OBSTACLE | VISITED
     field: jnp.ndarray        # float32 [L/s, L/s] planner distance field (coarse window)
+    bumped: jnp.ndarray       # bool [L/s, L/s] planner cells where a forward move collided
     window: jnp.ndarray       # int32 [2] top-left cell of the local map at the last decision
     goal: jnp.ndarray         # float32 [2] global goal (row, col) in cells
     frame: jnp.ndarray        # int32 [] frames into the episode
@@ -120,7 +121,8 @@ class World:
         self.turn = math.radians(c.turn_deg)
         self.hfov = math.radians(c.hfov_deg)
         self.P = c.L // c.plan_stride
-        self.plan_offsets = fl.disk_offsets(c.agent_radius / (c.cell_size * c.plan_stride))
+        # known obstacles grow by the agent's radius, rounded up to whole planner cells
+        self.plan_offsets = fl.disk_offsets(math.ceil(c.agent_radius / (c.cell_size * c.plan_stride)))
         ring, self.ring_angles = planner.ring_offsets(c.plan_dirs, self.forward_cells / c.plan_stride)
         self.ring = jnp.asarray(ring, jnp.float32)
         self.ring_angles = jnp.asarray(self.ring_angles, jnp.float32)
@@ -181,6 +183,7 @@ class World:
         state = EnvState(
             floor_id=fid.astype(jnp.int32), pose=pose, belief=belief,
             field=jnp.zeros((self.P, self.P), jnp.float32),
+            bumped=jnp.zeros((self.P, self.P), bool),
             window=self.local_top_left(pose), goal=start,
             frame=jnp.int32(0), path_length=jnp.float32(0),
             explored=jnp.int32(0), covered=jnp.int32(0))
@@ -193,7 +196,7 @@ class World:
         """Blocked cells and soft source of the coarse planning window."""
         c = self.config
         obstacle = frontier.crop((state.belief & OBSTACLE) > 0, state.window, c.L, True)
-        blocked = planner.coarse_blocked(obstacle, c.plan_stride, self.plan_offsets)
+        blocked = planner.coarse_blocked(obstacle, c.plan_stride, self.plan_offsets) | state.bumped
         goal = (state.goal - state.window) / c.plan_stride
         source = planner.soft_source((self.P, self.P), goal, c.plan_goal_weight)
         return blocked, source
@@ -211,10 +214,15 @@ class World:
         target = state.pose[:2] + jnp.where(action == planner.FORWARD, step, 0.0)
         ok = self.navigable(cells, target) & self.navigable(cells, 0.5 * (target + state.pose[:2]))
         pos = jnp.where(ok, target, state.pose[:2])
+        # a forward move that collided marks the planner cell ahead as blocked (like ANS's
+        # collision map), so the planner routes around what the map has not shown yet
+        bump = (action == planner.FORWARD) & ~ok
+        br, bc = jnp.floor((target - state.window) / c.plan_stride).astype(jnp.int32)
+        bumped = state.bumped.at[br, bc].set(state.bumped[br, bc] | bump, mode="drop")
         moved = jnp.linalg.norm(pos - state.pose[:2]) * c.cell_size
         pose = jnp.concatenate([pos, yaw[None]])
         belief = self.sense(state.belief, cells, pose, key)
-        return dataclasses.replace(state, pose=pose, belief=belief, field=field,
+        return dataclasses.replace(state, pose=pose, belief=belief, field=field, bumped=bumped,
                                    frame=state.frame + 1, path_length=state.path_length + moved)
 
     @staticmethod
@@ -236,7 +244,8 @@ class World:
         goal = self.goal_from_action(state, action)
         d_fg = frontier.goal_frontier_distance(state.belief, goal, c.d_max)
         r_f = frontier.frontier_reward(d_fg, c.d_min, c.d_max)
-        state = dataclasses.replace(state, goal=goal, window=self.local_top_left(state.pose))
+        state = dataclasses.replace(state, goal=goal, window=self.local_top_left(state.pose),
+                                    bumped=jnp.zeros_like(state.bumped))
         blocked, source = self.plan_inputs(state)
         state = dataclasses.replace(state, field=jnp.where(blocked, planner.BIG, source))
         cells = params.floors.cells[state.floor_id]

@@ -1,0 +1,381 @@
+"""Real floor plans -> Floor: ROS map_server maps (YAML + PGM/PNG) and DungeonMaps PNGs.
+
+Both loaders turn their image into one label array (FREE / OCC / UNKNOWN per source pixel, rows
+growing with world y), resample it to the project's cell size with ``resample`` and hand it to
+``envs.floor.make_floor``. Unknown cells become OUTSIDE: they stop rays and are not explorable.
+Every problem raises ``FloorError`` naming the file, the field or problem and what was expected.
+"""
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from scipy import ndimage, sparse
+
+from envs.floor import AGENT_RADIUS, CELL_SIZE, FloorError, make_floor
+
+FREE, OCC, UNKNOWN = 0, 1, 2
+ROS_MODES = ("trinary", "scale", "raw")
+ROS_REQUIRED = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
+MAP_EXTENSIONS = (".yaml", ".yml", ".png")
+IMAGE_EXTENSIONS = (".pgm", ".png")
+
+# DungeonMaps colours (RGB) and tolerances
+MARKER_RGB = (255, 216, 0)
+MARKER_TOL = 48        # max |channel - marker| for a marker pixel
+GREY_SPREAD = 32       # max (max - min channel) for a grey pixel
+LIGHT_GREY = 161       # grey >= this is free floor (midway between wall 127 and floor ~195)
+
+_WS = b" \t\r\n\v\f"
+
+
+# ----------------------------------------------------------------------------- image readers
+
+def read_pgm(path):
+    """A PGM (P5 binary or P2 ascii, maxval 1..65535) as float grey values scaled to 0..255."""
+    data = Path(path).read_bytes()
+    if data[:2] not in (b"P5", b"P2") or len(data) < 3 or data[2] not in _WS + b"#":
+        raise FloorError(f"{path}: wrong magic number {data[:3]!r} for a PGM file; "
+                         f"expected b'P5' (binary) or b'P2' (ascii) followed by whitespace")
+    pos, fields = 2, []
+    for name in ("width", "height", "maxval"):
+        while pos < len(data) and (data[pos] in _WS or data[pos] == ord("#")):
+            if data[pos] == ord("#"):               # comment to the end of the line
+                while pos < len(data) and data[pos] not in b"\r\n":
+                    pos += 1
+            else:
+                pos += 1
+        start = pos
+        while pos < len(data) and data[pos] not in _WS + b"#":
+            pos += 1
+        token = data[start:pos]
+        if not token:
+            raise FloorError(f"{path}: truncated PGM header: no {name}; expected "
+                             f"'width height maxval' after the magic number")
+        if not token.isdigit():
+            token = token.decode(errors="replace")
+            raise FloorError(f"{path}: bad PGM header: {name} is {token!r}; "
+                             f"expected a positive integer")
+        fields.append(int(token))
+    w, h, maxval = fields
+    if w == 0 or h == 0:
+        raise FloorError(f"{path}: bad PGM header: size {w} x {h}; "
+                         f"expected a positive width and height")
+    if not 1 <= maxval <= 65535:
+        raise FloorError(f"{path}: bad PGM maxval {maxval}; expected 1..65535")
+    if pos >= len(data) or data[pos] not in _WS:
+        raise FloorError(f"{path}: truncated PGM: no pixel data after the header "
+                         f"({w} x {h}, maxval {maxval})")
+    body = data[pos + 1:]
+    if data[:2] == b"P5":
+        nbytes = 1 if maxval < 256 else 2
+        n = len(body) // nbytes
+        if n < w * h:
+            raise FloorError(f"{path}: truncated PGM: {n} of {w * h} pixels ({w} x {h}, "
+                             f"{nbytes} byte(s) each for maxval {maxval})")
+        vals = np.frombuffer(body, np.uint8 if nbytes == 1 else ">u2", count=w * h)
+    else:
+        tokens = b" ".join(line.split(b"#")[0] for line in body.splitlines()).split()
+        if len(tokens) < w * h:
+            raise FloorError(f"{path}: truncated PGM: {len(tokens)} of {w * h} pixels "
+                             f"({w} x {h}, ascii P2)")
+        try:
+            vals = np.array([int(t) for t in tokens[:w * h]], np.int64)
+        except ValueError:
+            raise FloorError(f"{path}: bad PGM pixel data: non-integer value; expected ascii "
+                             f"integers 0..{maxval}") from None
+    if vals.max(initial=0) > maxval:
+        raise FloorError(f"{path}: bad PGM pixel data: value {int(vals.max())} exceeds maxval "
+                         f"{maxval}")
+    return vals.reshape(h, w).astype(np.float64) * (255.0 / maxval)
+
+
+def read_png(path):
+    """A PNG as (colour float [H, W, C] 0..255, RGB order, C = 1 or 3; transparent bool [H, W])."""
+    with open(path, "rb") as f:
+        sig = f.read(8)
+    if sig != b"\x89PNG\r\n\x1a\n":
+        raise FloorError(f"{path}: not a PNG file: signature {sig!r}; "
+                         f"expected b'\\x89PNG\\r\\n\\x1a\\n'")
+    # cv2 (libpng) returns None for any decode error, truncated data or a missing IEND chunk,
+    # never a partial image (checked by tests/test_maps.py).
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FloorError(f"{path}: corrupt or truncated PNG (libpng could not decode it)")
+    scale = 255.0 / (65535.0 if img.dtype == np.uint16 else 255.0)
+    img = img.astype(np.float64) * scale
+    if img.ndim == 2:
+        return img[..., None], np.zeros(img.shape, bool)
+    transparent = img[..., 3] == 0 if img.shape[2] == 4 else np.zeros(img.shape[:2], bool)
+    return img[..., 2::-1], transparent          # BGR(A) -> RGB
+
+
+def read_image(path):
+    """(colour, transparent) of a .pgm or .png file; see read_pgm / read_png."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".pgm":
+        grey = read_pgm(path)
+        return grey[..., None], np.zeros(grey.shape, bool)
+    if ext == ".png":
+        return read_png(path)
+    raise FloorError(f"{path}: unsupported image format '{ext}'; expected one of "
+                     f"{', '.join(IMAGE_EXTENSIONS)}")
+
+
+# ----------------------------------------------------------------------------- resampling
+
+def _overlap_matrix(n_src, source_resolution, resolution):
+    """Sparse [n_dst, n_src]: the fraction of each target cell's length covered by each pixel."""
+    ratio = source_resolution / resolution           # target cells per source pixel
+    n_dst = max(1, math.ceil(n_src * ratio - 1e-9))
+    j = np.broadcast_to(np.arange(n_src)[:, None], (n_src, math.ceil(ratio) + 2))
+    i = np.floor(j * ratio).astype(np.int64) + np.arange(j.shape[1])[None]
+    w = np.minimum((j + 1) * ratio, i + 1) - np.maximum(j * ratio, i)
+    keep = (w > 1e-9) & (i < n_dst)
+    return sparse.csr_matrix((w[keep], (i[keep], j[keep])), shape=(n_dst, n_src))
+
+
+def resampled_shape(shape, source_resolution, resolution=CELL_SIZE):
+    """(rows, cols) of the target grid covering a source map of ``shape`` pixels."""
+    return tuple(max(1, math.ceil(n * source_resolution / resolution - 1e-9)) for n in shape)
+
+
+def resample(labels, source_resolution, resolution=CELL_SIZE):
+    """Resample a FREE/OCC/UNKNOWN label array to ``resolution``; returns (occupied, outside).
+
+    Both grids share the lower-left corner; the target grid covers the whole source extent.
+    Rule, from the area of each target cell overlapped by each source pixel (exact, any ratio,
+    down- or upsampling): the cell is occupied if any overlapping pixel is occupied (thin walls
+    survive), else outside if more than half of its area is unknown (area beyond the source
+    extent counts as unknown), else free.
+    """
+    rows = _overlap_matrix(labels.shape[0], source_resolution, resolution)
+    cols = _overlap_matrix(labels.shape[1], source_resolution, resolution)
+
+    def fraction(mask):
+        return (cols @ (rows @ mask.astype(np.float64)).T).T
+
+    occupied = fraction(labels == OCC) > 0
+    covered = np.outer(rows.sum(axis=1), cols.sum(axis=1))
+    unknown = fraction(labels == UNKNOWN) + (1.0 - covered)
+    outside = ~occupied & (unknown > 0.5 + 1e-9)
+    return occupied, outside
+
+
+def source_to_cell(pixel, height, source_resolution, resolution=CELL_SIZE):
+    """Target (row, col) of a source pixel (row from the image top, col; may be fractional)."""
+    row, col = pixel
+    y = (height - row - 0.5) * source_resolution
+    x = (col + 0.5) * source_resolution
+    return int(math.floor(y / resolution + 1e-9)), int(math.floor(x / resolution + 1e-9))
+
+
+def floor_from_labels(labels, source_resolution, start=None, *, M, resolution=CELL_SIZE,
+                      origin=(0.0, 0.0, 0.0), agent_radius=AGENT_RADIUS, rng=None, source):
+    """Resample world-oriented labels (row 0 = lowest y) and build the Floor.
+
+    ``start``: None (sampled) or a source pixel (row from the image top, col).
+    """
+    h, w = labels.shape
+    shape = resampled_shape(labels.shape, source_resolution, resolution)
+    if max(shape) > M:   # fail before resampling; make_floor raises its "needs M >= ..." message
+        make_floor(np.zeros(shape, bool), np.zeros(shape, bool), M=M, resolution=resolution,
+                   source=source)
+    cell = None
+    if start is not None:
+        row, col = start
+        if not (0 <= row < h and 0 <= col < w):
+            raise FloorError(f"{source}: start pixel (row {row}, col {col}) is outside the "
+                             f"{h} x {w} image; expected 0 <= row < {h}, 0 <= col < {w}")
+        cell = source_to_cell(start, h, source_resolution, resolution)
+        cell = (min(cell[0], shape[0] - 1), min(cell[1], shape[1] - 1))
+    occupied, outside = resample(labels, source_resolution, resolution)
+    return make_floor(occupied, outside, cell, M=M, resolution=resolution, origin=origin,
+                      agent_radius=agent_radius, rng=rng, source=source)
+
+
+# ----------------------------------------------------------------------------- ROS map_server
+
+def _number(doc, key, path):
+    v = doc[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise FloorError(f"{path}: field '{key}' is {v!r}; expected a finite number")
+    return float(v)
+
+
+def read_ros_yaml(yaml_path):
+    """Validated map_server metadata: dict(image (a Path), resolution, origin, negate, ...)."""
+    path = Path(yaml_path)
+    if not path.is_file():
+        raise FloorError(f"{path}: map YAML file not found")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise FloorError(f"{path}: invalid YAML: {e}") from None
+    if not isinstance(doc, dict):
+        raise FloorError(f"{path}: expected a YAML mapping with keys {', '.join(ROS_REQUIRED)}; "
+                         f"got {type(doc).__name__}")
+    for key in ROS_REQUIRED:
+        if key not in doc:
+            raise FloorError(f"{path}: missing required key '{key}' (map_server needs "
+                             f"{', '.join(ROS_REQUIRED)})")
+    image = doc["image"]
+    if not isinstance(image, str) or not image:
+        raise FloorError(f"{path}: field 'image' is {image!r}; expected a file path")
+    resolution = _number(doc, "resolution", path)
+    if resolution <= 0:
+        raise FloorError(f"{path}: field 'resolution' is {resolution}; "
+                         f"expected metres per pixel > 0")
+    origin = doc["origin"]
+    if (not isinstance(origin, (list, tuple)) or len(origin) != 3
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                   for v in origin)):
+        raise FloorError(f"{path}: field 'origin' is {origin!r}; expected [x, y, yaw], "
+                         f"3 finite numbers")
+    negate = doc["negate"]
+    if negate not in (0, 1) or not isinstance(negate, (int, bool)):
+        raise FloorError(f"{path}: field 'negate' is {negate!r}; expected 0 or 1")
+    occ, free = _number(doc, "occupied_thresh", path), _number(doc, "free_thresh", path)
+    if not 0.0 <= free < occ <= 1.0:
+        raise FloorError(f"{path}: thresholds free_thresh={free}, occupied_thresh={occ}; "
+                         f"expected 0 <= free_thresh < occupied_thresh <= 1")
+    mode = doc.get("mode", "trinary")
+    if mode not in ROS_MODES:
+        raise FloorError(f"{path}: field 'mode' is {mode!r}; "
+                         f"expected one of {', '.join(ROS_MODES)}")
+    image = Path(image) if Path(image).is_absolute() else path.parent / image
+    return dict(image=image, resolution=resolution, origin=tuple(float(v) for v in origin),
+                negate=bool(negate), occupied_thresh=occ, free_thresh=free, mode=mode)
+
+
+def ros_labels(colour, transparent, *, negate, occupied_thresh, free_thresh, mode):
+    """map_server value interpretation -> FREE/OCC/UNKNOWN labels (image orientation).
+
+    x = mean of the colour channels. trinary/scale: p = (255 - x)/255 (x/255 if negate);
+    fully transparent pixels are unknown. raw: v = x (255 - x if negate, as map_server does) is
+    an occupancy percent, p = v/100; v > 100 (255 is -1) is unknown. Then p > occupied_thresh is
+    occupied, p < free_thresh free, anything else unknown (scale's graded values included).
+    """
+    x = colour.mean(axis=-1)
+    if mode == "raw":
+        v = np.rint(255.0 - x if negate else x)
+        p = np.where(v <= 100, v / 100.0, np.nan)
+    else:
+        p = x / 255.0 if negate else (255.0 - x) / 255.0
+        p = np.where(transparent, np.nan, p)
+    labels = np.where(p > occupied_thresh, OCC, np.where(p < free_thresh, FREE, UNKNOWN))
+    return labels.astype(np.uint8)
+
+
+def load_ros_map(yaml_path, *, M=480, resolution=CELL_SIZE, agent_radius=AGENT_RADIUS,
+                 start=None, rng=None):
+    """A ROS map_server map (YAML + .pgm/.png image) as a Floor at ``resolution``.
+
+    ``start``: None (sampled with ``rng``) or a source pixel (row from the image top, col).
+    Floor.origin is the YAML origin (x, y, yaw) moved by the padding.
+    """
+    meta = read_ros_yaml(yaml_path)
+    if not meta["image"].is_file():
+        raise FloorError(f"{yaml_path}: image file {meta['image']} (field 'image') not found")
+    try:
+        colour, transparent = read_image(meta["image"])
+    except OSError as e:
+        raise FloorError(f"{yaml_path}: image {meta['image']}: cannot read: {e}") from None
+    except FloorError as e:
+        raise FloorError(f"{yaml_path}: image {e}") from None
+    labels = ros_labels(colour, transparent, negate=meta["negate"], mode=meta["mode"],
+                        occupied_thresh=meta["occupied_thresh"], free_thresh=meta["free_thresh"])
+    return floor_from_labels(labels[::-1], meta["resolution"], start, M=M, resolution=resolution,
+                             origin=meta["origin"], agent_radius=agent_radius, rng=rng,
+                             source=str(yaml_path))
+
+
+# ----------------------------------------------------------------------------- DungeonMaps
+
+def dungeon_labels(colour, transparent, source="<image>"):
+    """(labels, marker mask) of a DungeonMaps image (image orientation).
+
+    Marker yellow (within MARKER_TOL per channel) is free; a grey pixel (channel spread <=
+    GREY_SPREAD) is free if light (>= LIGHT_GREY, floor ~195), occupied if dark (walls and the
+    outside are 127); fully transparent pixels are unknown; anything else is an error.
+    """
+    marker = np.abs(colour - np.array(MARKER_RGB, np.float64)).max(axis=-1) <= MARKER_TOL
+    grey = (colour.max(axis=-1) - colour.min(axis=-1)) <= GREY_SPREAD
+    light = colour.mean(axis=-1) >= LIGHT_GREY
+    labels = np.where(marker | (grey & light), FREE, OCC).astype(np.uint8)
+    labels[transparent] = UNKNOWN
+    bad = ~(marker | grey | transparent)
+    if bad.any():
+        r, c = map(int, np.argwhere(bad)[0])
+        rgb = tuple(int(v) for v in colour[r, c])
+        raise FloorError(f"{source}: {int(bad.sum())} of {bad.size} pixels match no DungeonMaps "
+                         f"class (first at row {r}, col {c}: RGB {rgb}); "
+                         f"expected grey (127 wall, ~195 free) or marker yellow {MARKER_RGB}")
+    return labels, marker & ~transparent
+
+
+def load_dungeon_png(png_path, *, M=480, source_resolution=0.025, resolution=CELL_SIZE,
+                     agent_radius=AGENT_RADIUS, start="marker", rng=None):
+    """A DungeonMaps PNG as a Floor (origin (0, 0, 0) at the image's lower-left corner).
+
+    ``start``: "marker" (centre of the largest yellow square; error if there is none), None
+    (sampled with ``rng``) or a source pixel (row from the image top, col).
+    """
+    path = Path(png_path)
+    if not path.is_file():
+        raise FloorError(f"{path}: DungeonMaps PNG file not found")
+    colour, transparent = read_png(path)
+    labels, marker = dungeon_labels(colour, transparent, str(path))
+    if isinstance(start, str):
+        if start != "marker":
+            raise FloorError(f"{path}: start={start!r}; expected 'marker', None or (row, col)")
+        blobs, n = ndimage.label(marker, structure=np.ones((3, 3), bool))
+        if n == 0:
+            raise FloorError(f"{path}: no start marker (yellow RGB {MARKER_RGB}) in the image; "
+                             f"expected one, or pass start=None to sample a start")
+        biggest = np.argmax(np.bincount(blobs.ravel())[1:]) + 1
+        start = tuple(float(v) for v in np.argwhere(blobs == biggest).mean(axis=0))
+    return floor_from_labels(labels[::-1], source_resolution, start, M=M, resolution=resolution,
+                             agent_radius=agent_radius, rng=rng, source=str(path))
+
+
+# ----------------------------------------------------------------------------- dispatch
+
+def load_map(path, **kw):
+    """Load one map by extension: .yaml/.yml -> load_ros_map, .png -> load_dungeon_png."""
+    ext = Path(path).suffix.lower()
+    if ext in (".yaml", ".yml"):
+        return load_ros_map(path, **kw)
+    if ext == ".png":
+        return load_dungeon_png(path, **kw)
+    raise FloorError(f"{path}: unsupported map file extension '{ext}'; expected one of "
+                     f"{', '.join(MAP_EXTENSIONS)} (.yaml/.yml: ROS map_server, .png: DungeonMaps)")
+
+
+def map_files(folder):
+    """The map files of a folder sorted by name: YAMLs and the PNGs that no YAML there uses."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FloorError(f"{folder}: map folder not found")
+    files = sorted(p for p in folder.iterdir()
+                   if p.is_file() and p.suffix.lower() in MAP_EXTENSIONS)
+    used = set()
+    for p in files:
+        if p.suffix.lower() != ".png":
+            try:
+                used.add(read_ros_yaml(p)["image"].resolve())
+            except FloorError:
+                pass          # reported when the YAML itself is loaded
+    files = [p for p in files if p.resolve() not in used]
+    if not files:
+        raise FloorError(f"{folder}: no map files in the folder; expected files ending in "
+                         f"{', '.join(MAP_EXTENSIONS)}")
+    return files
+
+
+def load_map_folder(folder, *, limit=None, **kw):
+    """(floors, names) of the first ``limit`` maps of a folder, sorted by file name."""
+    files = map_files(folder)[:limit]
+    return [load_map(p, **kw) for p in files], [p.name for p in files]
