@@ -93,7 +93,7 @@ def follow(field, pos, yaw, ring, ring_angles, turn, tolerance=1e-3):
     Looks at the field on a ring of points around the agent; the lowest is the short-term goal.
     Forward when it lies within ``turn`` of the heading, else turn towards it. At a local minimum
     (the goal, or the reachable cell nearest to it) the agent turns in place (it scans).
-    Returns (action, arrived).
+    Returns (action, arrived, the short-term goal point).
     """
     here = lookup(field, pos)
     vals = lookup(field, pos + ring)
@@ -102,4 +102,4 @@ def follow(field, pos, yaw, ring, ring_angles, turn, tolerance=1e-3):
     d = ring_angles[k] - yaw
     delta = jnp.arctan2(jnp.sin(d), jnp.cos(d))   # wrapped to (-pi, pi]
     action = jnp.where(jnp.abs(delta) <= turn, FORWARD, jnp.where(delta > 0, LEFT, RIGHT))
-    return jnp.where(arrived, LEFT, action), arrived
+    return jnp.where(arrived, LEFT, action), arrived, pos + ring[k]

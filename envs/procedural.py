@@ -154,13 +154,26 @@ def _gap(a, b):
 
 # ---------------------------------------------------------------------------------- generation
 
-def _bsp(keys, p, R0, H, C0, W, cw, t):
+class _Uniforms:
+    """Consecutive slices of one array of uniform numbers (one threefry call per floor keeps the
+    compile short)."""
+
+    def __init__(self, key, n):
+        self.u, self.i = jax.random.uniform(key, (n,)), 0
+
+    def __call__(self, *shape):
+        k = int(np.prod(shape))
+        assert self.i + k <= self.u.shape[0], "too few uniforms drawn"
+        self.i += k
+        return self.u[self.i - k:self.i].reshape(shape)
+
+
+def _bsp(u, p, R0, H, C0, W, cw, t):
     """Rooms of the box [R0, R0+H) x [C0, C0+W) (W >= H): top part, corridor rows of height
     ``cw`` (absent when 0), bottom part, each part split for ``p.levels`` levels.
     Returns r0, r1, c0, c1, alive of 2 * 2**levels rooms followed by the corridor."""
     mr = _cells(p.min_room) + t                      # smallest room rectangle side
-    u = jax.random.uniform(next(keys), (2,))
-    cut = R0 + mr + jnp.floor(_lerp((0.3, 0.7), u[0]) * jnp.maximum(H - cw - 2 * mr, 0)).astype(
+    cut = R0 + mr + jnp.floor(_lerp((0.3, 0.7), u()) * jnp.maximum(H - cw - 2 * mr, 0)).astype(
         jnp.int32)
     r0 = jnp.stack([R0, cut + cw])
     r1 = jnp.stack([cut, R0 + H])
@@ -170,16 +183,16 @@ def _bsp(keys, p, R0, H, C0, W, cw, t):
     final = jnp.zeros(2, bool)
     for _ in range(p.levels):                        # static: doubles the node arrays each level
         n = r0.shape[0]
-        u = jax.random.uniform(next(keys), (8, n))
+        v = u(7, n)
         h, w = r1 - r0, c1 - c0
         can_v, can_h = w >= 2 * mr, h >= 2 * mr      # v: a vertical wall (splits the columns)
-        vert = jnp.where(can_v & can_h, w * _lerp((0.85, 1.18), u[0]) > h, can_v)
-        split = alive & ~final & (can_v | can_h) & (h * w * RES**2 > _lerp(p.split_area, u[1]))
+        vert = jnp.where(can_v & can_h, w * _lerp((0.85, 1.18), v[0]) > h, can_v)
+        split = alive & ~final & (can_v | can_h) & (h * w * RES**2 > _lerp(p.split_area, v[1]))
         lo, L = jnp.where(vert, c0, r0), jnp.where(vert, w, h)
-        nw = _cells(_lerp(p.narrow_width, u[2])) + t
-        narrow = (u[3] < p.p_narrow) & (L >= nw + mr)
-        narrow_low = u[4] < 0.5
-        f = (u[5] + u[6]) / 2                        # split position, biased to the middle
+        nw = _cells(_lerp(p.narrow_width, v[2])) + t
+        narrow = (v[3] < p.p_narrow) & (L >= nw + mr)
+        narrow_low = v[4] < 0.5
+        f = (v[5] + v[6]) / 2                        # split position, biased to the middle
         pos = lo + mr + jnp.floor(f * (L - 2 * mr + 1)).astype(jnp.int32)
         pos = jnp.where(narrow, jnp.where(narrow_low, lo + nw, lo + L - nw), pos)
         sv, sh = split & vert, split & ~vert
@@ -194,30 +207,32 @@ def _bsp(keys, p, R0, H, C0, W, cw, t):
             jnp.append(c1, C0 + W), jnp.append(alive, corridor))
 
 
-def generate_floor(key, preset="hm3d", M=None) -> Floor:
-    """One procedural floor (jnp arrays) from a PRNG key; ``preset`` (name or FloorPreset) and
-    ``M`` are static. vmap over keys for a batch."""
+def floor_layout(key, preset="hm3d", M=None):
+    """The rectangles of one floor, before painting (``preset`` and ``M`` static). A dict of
+    rooms / openings / furniture: int32 [n, 4] rectangles (r0, r1, c0, c1), half-open, with
+    bool [n] ``*_on`` flags; ``arch`` marks openings that are archways; ``wall`` is the wall
+    thickness in cells."""
     p = _preset(preset)
     M = M or p.default_M
-    keys = iter(jax.random.split(key, 16))
-    u = jax.random.uniform(next(keys), (8,))
+    N, K, S = 2 * 2**p.levels + 1, p.n_furniture, 2 * 2**p.levels + 1 + p.n_loops
+    u = _Uniforms(key, 16 + 7 * N * p.levels + 2 * N * N + 4 * S + 10 * N * K)
+    g = u(9)
 
     # ---- building box and walls
-    t = jax.random.randint(next(keys), (), 2, 5)     # wall thickness 2-4 cells (0.1-0.2 m)
+    t = 2 + jnp.floor(3 * g[8]).astype(jnp.int32)   # wall thickness 2-4 cells (0.1-0.2 m)
     a, b = (t + 1) // 2, t // 2                      # the wall of a cut at s covers [s - b, s + a)
-    target = _lerp(p.area, u[0])                     # explorable m^2 aimed at
-    box_area = target * _lerp(p.box_slack, u[1]) / RES**2
+    target = _lerp(p.area, g[0])                     # explorable m^2 aimed at
+    box_area = target * _lerp(p.box_slack, g[1]) / RES**2
     lim = M - 2 * PAD
-    has_corridor = u[2] < p.p_corridor
-    cw = jnp.where(has_corridor, _cells(_lerp(p.corridor_width, u[3])) + t, 0)
-    W = jnp.clip(jnp.sqrt(box_area * jnp.exp(_lerp((0.0, 0.8), u[4]))), 0, lim)
+    has_corridor = g[2] < p.p_corridor
+    cw = jnp.where(has_corridor, _cells(_lerp(p.corridor_width, g[3])) + t, 0)
+    W = jnp.clip(jnp.sqrt(box_area * jnp.exp(_lerp((0.0, 0.8), g[4]))), 0, lim)
     H = jnp.clip(box_area / W, 2 * (_cells(p.min_room) + t) + cw + 8, W)
     W, H = W.astype(jnp.int32), H.astype(jnp.int32)
-    R0 = PAD + jnp.floor(u[5] * (lim - H + 1)).astype(jnp.int32)
-    C0 = PAD + jnp.floor(u[6] * (lim - W + 1)).astype(jnp.int32)
-    r0, r1, c0, c1, alive = _bsp(keys, p, R0, H, C0, W, cw, t)
-    r0, r1, c0, c1 = jnp.where(u[7] < 0.5, jnp.stack([r0, r1, c0, c1]), jnp.stack([c0, c1, r0, r1]))
-    N = r0.shape[0]
+    R0 = PAD + jnp.floor(g[5] * (lim - H + 1)).astype(jnp.int32)
+    C0 = PAD + jnp.floor(g[6] * (lim - W + 1)).astype(jnp.int32)
+    r0, r1, c0, c1, alive = _bsp(u, p, R0, H, C0, W, cw, t)
+    r0, r1, c0, c1 = jnp.where(g[7] < 0.5, jnp.stack([r0, r1, c0, c1]), jnp.stack([c0, c1, r0, r1]))
     ids = jnp.arange(N)
 
     # ---- adjacency: rooms sharing a wall with an interior overlap that fits a door
@@ -236,10 +251,9 @@ def generate_floor(key, preset="hm3d", M=None) -> Floor:
     # ---- Prim's spanning tree with random weights, grown until the target area is reached
     interior = jnp.where(alive, (r1 - r0 - t) * (c1 - c0 - t), 0)
     is_corr = ids == N - 1
-    wts = jax.random.uniform(next(keys), (N, N))
+    wts = u(N, N)
     wts = wts + wts.T - 2.0 * (col(is_corr) | row(is_corr))
-    root = jnp.where(has_corridor, N - 1,
-                     jax.random.categorical(next(keys), jnp.where(alive[:-1], 0.0, -jnp.inf)))
+    root = jnp.where(has_corridor, N - 1, jnp.argmax(jnp.where(alive, u(N), -1.0)))
     goal = target / RES**2 / p.fill                  # interior cells aimed at
     cap = p.area[1] / RES**2 / p.fill                # a room that would overshoot this is skipped
 
@@ -257,18 +271,17 @@ def generate_floor(key, preset="hm3d", M=None) -> Floor:
     # ---- openings: one per tree edge (room j to its parent), plus a few loop doors
     tree = (row(parent) == col(ids)) | (col(parent) == row(ids))
     loop_ok = adj & col(in_tree) & row(in_tree) & ~tree & (col(ids) < row(ids))
-    score, flat = lax.top_k(jnp.where(loop_ok, jax.random.uniform(next(keys), (N, N)), -1.0).ravel(),
-                            p.n_loops)
-    u = jax.random.uniform(next(keys), (4, N + p.n_loops))
+    score, flat = lax.top_k(jnp.where(loop_ok, u(N, N), -1.0).ravel(), p.n_loops)
+    q = u(4, S)
     oi = jnp.concatenate([jnp.maximum(parent, 0), flat // N])
     oj = jnp.concatenate([ids, flat % N])
-    on = jnp.concatenate([parent >= 0, (score >= 0) & (u[0, N:] < p.p_loop)])
-    arch = on & jnp.concatenate([(u[1, :N] < p.p_arch) & ~is_corr[parent] & ~is_corr,
+    on = jnp.concatenate([parent >= 0, (score >= 0) & (q[0, N:] < p.p_loop)])
+    arch = on & jnp.concatenate([(q[1, :N] < p.p_arch) & ~is_corr[oi[:N]] & ~is_corr,
                                  jnp.zeros(p.n_loops, bool)])  # corridors keep their doors
     v, s, lo, hi = is_v[oi, oj], wall[oi, oj], o0[oi, oj], o1[oi, oj]
-    width = DOOR_MIN + jnp.floor((DOOR_MAX - DOOR_MIN + 1) * u[2] ** 2).astype(jnp.int32)
+    width = DOOR_MIN + jnp.floor((DOOR_MAX - DOOR_MIN + 1) * q[2] ** 2).astype(jnp.int32)
     width = jnp.minimum(width, hi - lo - 2 * FRAME)
-    d0 = lo + FRAME + jnp.floor(u[3] * (hi - lo - 2 * FRAME - width + 1)).astype(jnp.int32)
+    d0 = lo + FRAME + jnp.floor(q[3] * (hi - lo - 2 * FRAME - width + 1)).astype(jnp.int32)
     d0, d1 = jnp.where(arch, lo, d0), jnp.where(arch, hi, d0 + width)
     opening = (jnp.where(v, d0, s - b), jnp.where(v, d1, s + a),
                jnp.where(v, s - b, d0), jnp.where(v, s + a, d1))
@@ -277,27 +290,27 @@ def generate_floor(key, preset="hm3d", M=None) -> Floor:
     K = p.n_furniture
     ir0, ir1, ic0, ic1 = r0 + a, r1 - b, c0 + a, c1 - b
     ih, iw = col(ir1 - ir0), col(ic1 - ic0)
-    u = jax.random.uniform(next(keys), (10, N, K))
-    side = jnp.floor(u[0] * 4).astype(jnp.int32)     # 0 top, 1 bottom, 2 left, 3 right wall
+    v = u(10, N, K)
+    side = jnp.floor(v[0] * 4).astype(jnp.int32)     # 0 top, 1 bottom, 2 left, 3 right wall
     along_rows = side >= 2
     L_al, L_pp = jnp.where(along_rows, ih, iw), jnp.where(along_rows, iw, ih)
-    length = jnp.minimum(_lerp((12, 44), u[1]), L_al - CLEAR).astype(jnp.int32)
-    depth = jnp.minimum(_lerp((7, 40), u[2] ** 2), 0.45 * L_pp).astype(jnp.int32)
-    x = jnp.floor(u[3] * (L_al - length + 1)).astype(jnp.int32)
+    length = jnp.minimum(_lerp((12, 44), v[1]), L_al - CLEAR).astype(jnp.int32)
+    depth = jnp.minimum(_lerp((7, 40), v[2] ** 2), 0.45 * L_pp).astype(jnp.int32)
+    x = jnp.floor(v[3] * (L_al - length + 1)).astype(jnp.int32)
     x = jnp.where(x < CLEAR, 0, x)                   # snap into the corner or keep CLEAR from it
     x = jnp.where(L_al - length - x < CLEAR, L_al - length, x)
     y = jnp.where(side % 2 == 0, 0, L_pp - depth)
     fr0, fr1 = jnp.where(along_rows, x, y), jnp.where(along_rows, x + length, y + depth)
     fc0, fc1 = jnp.where(along_rows, y, x), jnp.where(along_rows, y + depth, x + length)
     flush_ok = (length >= 8) & (depth >= 6)
-    hh, ww = _lerp((10, 30), u[4]).astype(jnp.int32), _lerp((10, 30), u[5]).astype(jnp.int32)
-    sr = CLEAR + jnp.floor(u[6] * (ih - 2 * CLEAR - hh + 1)).astype(jnp.int32)
-    sc = CLEAR + jnp.floor(u[7] * (iw - 2 * CLEAR - ww + 1)).astype(jnp.int32)
+    hh, ww = _lerp((10, 30), v[4]).astype(jnp.int32), _lerp((10, 30), v[5]).astype(jnp.int32)
+    sr = CLEAR + jnp.floor(v[6] * (ih - 2 * CLEAR - hh + 1)).astype(jnp.int32)
+    sc = CLEAR + jnp.floor(v[7] * (iw - 2 * CLEAR - ww + 1)).astype(jnp.int32)
     island_ok = (ih - 2 * CLEAR - hh >= 0) & (iw - 2 * CLEAR - ww >= 0)
-    island = u[8] < 0.3
+    island = v[8] < 0.3
     piece = (col(ir0) + jnp.where(island, sr, fr0), col(ir0) + jnp.where(island, sr + hh, fr1),
              col(ic0) + jnp.where(island, sc, fc0), col(ic0) + jnp.where(island, sc + ww, fc1))
-    ok = jnp.where(island, island_ok, flush_ok) & (u[9] < 0.8)
+    ok = jnp.where(island, island_ok, flush_ok) & (v[9] < 0.8)
     ok &= col(in_tree & (jnp.minimum(ir1 - ir0, ic1 - ic0) >= FURNISH_MIN))
     far = _gap([q[..., None] for q in piece], [q[None, None] for q in opening]) >= CLEAR
     ok &= jnp.all(far | ~on[None, None], axis=-1)
@@ -309,37 +322,65 @@ def generate_floor(key, preset="hm3d", M=None) -> Floor:
         keep.append(ok_k)
     keep = jnp.stack(keep, 1)
 
-    # ---- paint
-    building = _paint(M, r0 - b, r1 + a, c0 - b, c1 + a, in_tree)
-    inside = _paint(M, ir0, ir1, ic0, ic1, in_tree) | _paint(M, *opening, on)
-    furniture = _paint(M, *(q.ravel() for q in piece), keep.ravel())
-    free = inside & ~furniture
+    rect = lambda q: jnp.stack([x.ravel() for x in q], -1).astype(jnp.int32)
+    return dict(rooms=rect((r0, r1, c0, c1)), room_on=in_tree, wall=t,
+                openings=rect(opening), opening_on=on, arch=arch,
+                furniture=rect(piece), furniture_on=keep.ravel())
+
+
+def paint_floor(layout, key, M) -> Floor:
+    """Paint a layout into an M x M Floor; ``key`` draws the start cell."""
+    t = layout["wall"]
+    a, b = (t + 1) // 2, t // 2
+    r0, r1, c0, c1 = layout["rooms"].T
+    on = layout["room_on"]
+    building = _paint(M, r0 - b, r1 + a, c0 - b, c1 + a, on)
+    inside = (_paint(M, r0 + a, r1 - b, c0 + a, c1 - b, on)
+              | _paint(M, *layout["openings"].T, layout["opening_on"]))
+    free = inside & ~_paint(M, *layout["furniture"].T, layout["furniture_on"])
     navigable = ~dilate_disk(~free)                  # one component by construction (docstring)
     explorable = dilate_disk(navigable) & free
-    k1, k2 = jax.random.split(next(keys))
-    r = jax.random.categorical(k1, jnp.log(navigable.sum(1).astype(jnp.float32)))
-    c = jax.random.categorical(k2, jnp.where(navigable[r], 0.0, -jnp.inf))
+    u = jax.random.uniform(key, (2,))                # start: a uniform navigable cell
+    per_row = jnp.cumsum(navigable.sum(1))
+    r = jnp.sum(per_row <= jnp.minimum(jnp.floor(u[0] * per_row[-1]), per_row[-1] - 1))
+    in_row = jnp.cumsum(navigable[r])
+    c = jnp.sum(in_row <= jnp.minimum(jnp.floor(u[1] * in_row[-1]), in_row[-1] - 1))
     cells = (jnp.where(building, 0, OUTSIDE) | jnp.where(building & ~free, OCCUPIED, 0)
              | jnp.where(explorable, EXPLORABLE, 0) | jnp.where(navigable, NAVIGABLE, 0))
     return Floor(cells=cells.astype(jnp.uint8), start=jnp.stack([r, c]).astype(jnp.int32),
                  resolution=jnp.float32(RES), origin=jnp.zeros(3, jnp.float32))
 
 
+def generate_floor(key, preset="hm3d", M=None) -> Floor:
+    """One procedural floor (jnp arrays) from a PRNG key; ``preset`` (name or FloorPreset) and
+    ``M`` (default: the preset's) are static. vmap over keys for a batch."""
+    M = M or _preset(preset).default_M
+    layout = lax.optimization_barrier(floor_layout(key, preset, M))  # keeps compiles short
+    return paint_floor(layout, jax.random.fold_in(key, 1), M)
+
+
 # ---------------------------------------------------------------------------------- splits
 
 def floor_key(preset_name, split, index):
     """PRNG key of floor ``index`` of ``split`` ("train", "val", "test") of a preset. Splits are
-    disjoint by construction: each folds its own id into the preset's base key."""
+    disjoint by construction: each folds its own id into the preset's base key. ``split`` may also
+    be the split's id (a traced int)."""
     base = jax.random.PRNGKey(zlib.crc32(preset_name.encode()))
-    return jax.random.fold_in(jax.random.fold_in(base, SPLITS[split]), index)
+    split_id = SPLITS[split] if isinstance(split, str) else split
+    return jax.random.fold_in(jax.random.fold_in(base, split_id), index)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 3, 4))
-def generate_split(preset_name, split, start_index, count, M=None) -> Floor:
-    """Floors start_index .. start_index + count - 1 of a split, batched (leading axis count)."""
-    idx = start_index + jnp.arange(count)
-    keys = jax.vmap(lambda i: floor_key(preset_name, split, i))(idx)
+@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+def _generate_batch(preset_name, split_id, start_index, count, M):
+    keys = jax.vmap(lambda i: floor_key(preset_name, split_id, i))(start_index + jnp.arange(count))
     return jax.vmap(lambda k: generate_floor(k, preset_name, M))(keys)
+
+
+def generate_split(preset_name, split, start_index, count, M=None) -> Floor:
+    """Floors start_index .. start_index + count - 1 of a split, batched (leading axis count);
+    jitted, compiled once per (preset, count, M)."""
+    M = M or PRESETS[preset_name].default_M
+    return _generate_batch(preset_name, jnp.int32(SPLITS[split]), jnp.int32(start_index), count, M)
 
 
 # ---------------------------------------------------------------------------------- preview

@@ -130,13 +130,14 @@ def follow(field, pos, yaw, ring, ring_angles, turn, tolerance=1e-3):
     here = lookup(field, *pos)
     vals = [lookup(field, pos[0] + o[0], pos[1] + o[1]) for o in ring]
     k = int(np.argmin(vals))
+    stg = (pos[0] + ring[k][0], pos[1] + ring[k][1])
     if vals[k] >= here - tolerance:
-        return LEFT, True
+        return LEFT, True, stg
     d = ring_angles[k] - yaw
     delta = math.atan2(math.sin(d), math.cos(d))
     if abs(delta) <= turn:
-        return FORWARD, False
-    return (LEFT if delta > 0 else RIGHT), False
+        return FORWARD, False, stg
+    return (LEFT if delta > 0 else RIGHT), False, stg
 
 
 class NumpyWorld:
@@ -173,14 +174,17 @@ class NumpyWorld:
         bumped = np.zeros((w.P, w.P), bool)
 
         def blocked_of(belief):
-            return coarse_blocked(crop((belief & OBSTACLE) > 0, tl, L, True), c.plan_stride,
-                                  w.plan_offsets) | bumped
-        field = np.where(blocked_of(s["belief"]), BIG, source)
+            b = coarse_blocked(crop((belief & OBSTACLE) > 0, tl, L, True), c.plan_stride,
+                               w.plan_offsets)
+            q = np.floor((pose[:2] - tl) / c.plan_stride).astype(int)
+            b[max(q[0] - 1, 0):q[0] + 2, max(q[1] - 1, 0):q[1] + 2] = False
+            return b | bumped
         pose, belief, plen = s["pose"].copy(), s["belief"], s["path_length"]
+        field = np.where(blocked_of(s["belief"]), BIG, source)
         for _ in range(c.frames_per_goal):
             field = relax(field, blocked_of(belief), source, c.plan_iters)
             q = (pose[:2] - tl) / c.plan_stride
-            act, _ = follow(field, q, pose[2], self.ring, self.ring_angles, w.turn)
+            act, _, stg = follow(field, q, pose[2], self.ring, self.ring_angles, w.turn)
             yaw = pose[2] + (w.turn if act == LEFT else -w.turn if act == RIGHT else 0.0)
             yaw = math.atan2(math.sin(yaw), math.cos(yaw))
             target = pose[:2] + (w.forward_cells * np.array([math.sin(yaw), math.cos(yaw)])
@@ -190,9 +194,10 @@ class NumpyWorld:
                      for p in (target, mid))
             new = target if ok else pose[:2]
             if act == FORWARD and not ok:
-                br, bc = np.floor((target - tl) / c.plan_stride).astype(int)
-                if 0 <= br < w.P and 0 <= bc < w.P:
-                    bumped[br, bc] = True
+                for p in ((target - tl) / c.plan_stride, stg):
+                    br, bc = int(math.floor(p[0])), int(math.floor(p[1]))
+                    if 0 <= br < w.P and 0 <= bc < w.P:
+                        bumped[br, bc] = True
             plen += float(np.linalg.norm(new - pose[:2])) * c.cell_size
             pose = np.array([new[0], new[1], yaw])
             belief = self.sense(belief, cells, pose)

@@ -193,10 +193,18 @@ class World:
 
     # --- one frame --------------------------------------------------------------------------
     def plan_inputs(self, state):
-        """Blocked cells and soft source of the coarse planning window."""
+        """Blocked cells and soft source of the coarse planning window.
+
+        The agent's own planner cell and its 8 neighbours are never blocked by dilation (the
+        agent stands there, so it fits), only by cells where it collided.
+        """
         c = self.config
         obstacle = frontier.crop((state.belief & OBSTACLE) > 0, state.window, c.L, True)
-        blocked = planner.coarse_blocked(obstacle, c.plan_stride, self.plan_offsets) | state.bumped
+        blocked = planner.coarse_blocked(obstacle, c.plan_stride, self.plan_offsets)
+        q = jnp.floor((state.pose[:2] - state.window) / c.plan_stride).astype(jnp.int32)
+        i = jnp.arange(self.P)
+        near = (jnp.abs(i - q[0]) <= 1)[:, None] & (jnp.abs(i - q[1]) <= 1)[None, :]
+        blocked = (blocked & ~near) | state.bumped
         goal = (state.goal - state.window) / c.plan_stride
         source = planner.soft_source((self.P, self.P), goal, c.plan_goal_weight)
         return blocked, source
@@ -206,7 +214,7 @@ class World:
         blocked, source = self.plan_inputs(state)
         field = planner.relax(state.field, blocked, source, c.plan_iters)
         q = (state.pose[:2] - state.window) / c.plan_stride
-        action, _ = planner.follow(field, q, state.pose[2], self.ring, self.ring_angles, self.turn)
+        action, _, stg = planner.follow(field, q, state.pose[2], self.ring, self.ring_angles, self.turn)
         yaw = state.pose[2] + jnp.where(action == planner.LEFT, self.turn,
                                         jnp.where(action == planner.RIGHT, -self.turn, 0.0))
         yaw = jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw))
@@ -217,8 +225,9 @@ class World:
         # a forward move that collided marks the planner cell ahead as blocked (like ANS's
         # collision map), so the planner routes around what the map has not shown yet
         bump = (action == planner.FORWARD) & ~ok
-        br, bc = jnp.floor((target - state.window) / c.plan_stride).astype(jnp.int32)
-        bumped = state.bumped.at[br, bc].set(state.bumped[br, bc] | bump, mode="drop")
+        ahead = jnp.stack([(target - state.window) / c.plan_stride, stg])
+        br, bc = jnp.floor(ahead).astype(jnp.int32).T
+        bumped = state.bumped.at[br, bc].max(bump, mode="drop")
         moved = jnp.linalg.norm(pos - state.pose[:2]) * c.cell_size
         pose = jnp.concatenate([pos, yaw[None]])
         belief = self.sense(state.belief, cells, pose, key)
