@@ -30,6 +30,9 @@ Why the eroded free space is one connected component (so NAVIGABLE needs no floo
   * so every room's erosion is connected and contains the lines through its openings, and the
     rooms form a tree (plus loops) of openings. tests/test_procedural.py checks the result
     against the scipy reference on many floors.
+
+Speed (floors/s, M=480 hm3d / M=720 mp3d): ~130 / ~38 on 2 CPU cores (batch 16-64); ~138k / ~67k
+on one H100 at batch 1024 (jax 0.11.2). CPU and GPU give bit-identical floors.
 """
 import argparse
 import dataclasses
@@ -51,7 +54,7 @@ FRAME = 2                          # cells of wall kept between a door and a roo
 MIN_OVERLAP = DOOR_MIN + 2 * FRAME  # interior overlap two rooms need to share a door
 CLEAR = 10                         # clearance (cells) around furniture, see the module docstring
 FURNISH_MIN = 48                   # rooms narrower than this (2.4 m) get no furniture
-PAD = 8                            # cells between the building box and the map edge
+PAD = 8                            # OUTSIDE cells at least between the building and the map edge
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +86,11 @@ PRESETS = {
                         box_slack=(1.35, 1.9), fill=0.94, min_room=2.0, p_corridor=0.6,
                         corridor_width=(1.0, 1.8), p_narrow=0.15, narrow_width=(1.0, 1.5),
                         p_arch=0.2, n_loops=4, p_loop=0.5, n_furniture=4),
+    # not a paper scale: a flat of a few rooms for quick CPU runs (train.py's default)
+    "small": FloorPreset(default_M=240, area=(20.0, 45.0), levels=2, split_area=(8.0, 20.0),
+                         box_slack=(1.35, 1.9), fill=0.94, min_room=2.0, p_corridor=0.3,
+                         corridor_width=(1.0, 1.4), p_narrow=0.15, narrow_width=(1.0, 1.5),
+                         p_arch=0.2, n_loops=1, p_loop=0.5, n_furniture=3),
 }
 SPLITS = {"train": 0, "val": 1, "test": 2}
 
@@ -183,16 +191,16 @@ def _bsp(u, p, R0, H, C0, W, cw, t):
     final = jnp.zeros(2, bool)
     for _ in range(p.levels):                        # static: doubles the node arrays each level
         n = r0.shape[0]
-        v = u(7, n)
+        ub = u(7, n)
         h, w = r1 - r0, c1 - c0
         can_v, can_h = w >= 2 * mr, h >= 2 * mr      # v: a vertical wall (splits the columns)
-        vert = jnp.where(can_v & can_h, w * _lerp((0.85, 1.18), v[0]) > h, can_v)
-        split = alive & ~final & (can_v | can_h) & (h * w * RES**2 > _lerp(p.split_area, v[1]))
+        vert = jnp.where(can_v & can_h, w * _lerp((0.85, 1.18), ub[0]) > h, can_v)
+        split = alive & ~final & (can_v | can_h) & (h * w * RES**2 > _lerp(p.split_area, ub[1]))
         lo, L = jnp.where(vert, c0, r0), jnp.where(vert, w, h)
-        nw = _cells(_lerp(p.narrow_width, v[2])) + t
-        narrow = (v[3] < p.p_narrow) & (L >= nw + mr)
-        narrow_low = v[4] < 0.5
-        f = (v[5] + v[6]) / 2                        # split position, biased to the middle
+        nw = _cells(_lerp(p.narrow_width, ub[2])) + t
+        narrow = (ub[3] < p.p_narrow) & (L >= nw + mr)
+        narrow_low = ub[4] < 0.5
+        f = (ub[5] + ub[6]) / 2                       # split position, biased to the middle
         pos = lo + mr + jnp.floor(f * (L - 2 * mr + 1)).astype(jnp.int32)
         pos = jnp.where(narrow, jnp.where(narrow_low, lo + nw, lo + L - nw), pos)
         sv, sh = split & vert, split & ~vert
@@ -208,7 +216,7 @@ def _bsp(u, p, R0, H, C0, W, cw, t):
 
 
 def floor_layout(key, preset="hm3d", M=None):
-    """The rectangles of one floor, before painting (``preset`` and ``M`` static). A dict of
+    """The rectangles that generate_floor(key) paints (``preset`` and ``M`` static). A dict of
     rooms / openings / furniture: int32 [n, 4] rectangles (r0, r1, c0, c1), half-open, with
     bool [n] ``*_on`` flags; ``arch`` marks openings that are archways; ``wall`` is the wall
     thickness in cells."""
@@ -223,14 +231,14 @@ def floor_layout(key, preset="hm3d", M=None):
     a, b = (t + 1) // 2, t // 2                      # the wall of a cut at s covers [s - b, s + a)
     target = _lerp(p.area, g[0])                     # explorable m^2 aimed at
     box_area = target * _lerp(p.box_slack, g[1]) / RES**2
-    lim = M - 2 * PAD
+    lim = M - 2 * (PAD + 2)                          # the box, outer walls (<= 2 cells) aside
     has_corridor = g[2] < p.p_corridor
     cw = jnp.where(has_corridor, _cells(_lerp(p.corridor_width, g[3])) + t, 0)
     W = jnp.clip(jnp.sqrt(box_area * jnp.exp(_lerp((0.0, 0.8), g[4]))), 0, lim)
     H = jnp.clip(box_area / W, 2 * (_cells(p.min_room) + t) + cw + 8, W)
     W, H = W.astype(jnp.int32), H.astype(jnp.int32)
-    R0 = PAD + jnp.floor(g[5] * (lim - H + 1)).astype(jnp.int32)
-    C0 = PAD + jnp.floor(g[6] * (lim - W + 1)).astype(jnp.int32)
+    R0 = PAD + 2 + jnp.floor(g[5] * (lim - H + 1)).astype(jnp.int32)
+    C0 = PAD + 2 + jnp.floor(g[6] * (lim - W + 1)).astype(jnp.int32)
     r0, r1, c0, c1, alive = _bsp(u, p, R0, H, C0, W, cw, t)
     r0, r1, c0, c1 = jnp.where(g[7] < 0.5, jnp.stack([r0, r1, c0, c1]), jnp.stack([c0, c1, r0, r1]))
     ids = jnp.arange(N)
@@ -263,7 +271,8 @@ def floor_layout(key, preset="hm3d", M=None):
         k = jnp.argmin(jnp.where(cand, wts, jnp.inf).ravel())
         i, j = k // N, k % N
         add = (ids == j) & cand.ravel()[k] & (total < goal)
-        return in_tree | add, jnp.where(add, i, parent), total + jnp.sum(jnp.where(add, interior, 0))
+        total = total + jnp.sum(jnp.where(add, interior, 0))
+        return in_tree | add, jnp.where(add, i, parent), total
 
     in_tree, parent, _ = lax.fori_loop(0, N - 1, grow,
                                        (ids == root, jnp.full(N, -1), interior[root]))
@@ -272,16 +281,16 @@ def floor_layout(key, preset="hm3d", M=None):
     tree = (row(parent) == col(ids)) | (col(parent) == row(ids))
     loop_ok = adj & col(in_tree) & row(in_tree) & ~tree & (col(ids) < row(ids))
     score, flat = lax.top_k(jnp.where(loop_ok, u(N, N), -1.0).ravel(), p.n_loops)
-    q = u(4, S)
+    uo = u(4, S)
     oi = jnp.concatenate([jnp.maximum(parent, 0), flat // N])
     oj = jnp.concatenate([ids, flat % N])
-    on = jnp.concatenate([parent >= 0, (score >= 0) & (q[0, N:] < p.p_loop)])
-    arch = on & jnp.concatenate([(q[1, :N] < p.p_arch) & ~is_corr[oi[:N]] & ~is_corr,
+    on = jnp.concatenate([parent >= 0, (score >= 0) & (uo[0, N:] < p.p_loop)])
+    arch = on & jnp.concatenate([(uo[1, :N] < p.p_arch) & ~is_corr[oi[:N]] & ~is_corr,
                                  jnp.zeros(p.n_loops, bool)])  # corridors keep their doors
     v, s, lo, hi = is_v[oi, oj], wall[oi, oj], o0[oi, oj], o1[oi, oj]
-    width = DOOR_MIN + jnp.floor((DOOR_MAX - DOOR_MIN + 1) * q[2] ** 2).astype(jnp.int32)
+    width = DOOR_MIN + jnp.floor((DOOR_MAX - DOOR_MIN + 1) * uo[2] ** 2).astype(jnp.int32)
     width = jnp.minimum(width, hi - lo - 2 * FRAME)
-    d0 = lo + FRAME + jnp.floor(q[3] * (hi - lo - 2 * FRAME - width + 1)).astype(jnp.int32)
+    d0 = lo + FRAME + jnp.floor(uo[3] * (hi - lo - 2 * FRAME - width + 1)).astype(jnp.int32)
     d0, d1 = jnp.where(arch, lo, d0), jnp.where(arch, hi, d0 + width)
     opening = (jnp.where(v, d0, s - b), jnp.where(v, d1, s + a),
                jnp.where(v, s - b, d0), jnp.where(v, s + a, d1))
@@ -290,39 +299,39 @@ def floor_layout(key, preset="hm3d", M=None):
     K = p.n_furniture
     ir0, ir1, ic0, ic1 = r0 + a, r1 - b, c0 + a, c1 - b
     ih, iw = col(ir1 - ir0), col(ic1 - ic0)
-    v = u(10, N, K)
-    side = jnp.floor(v[0] * 4).astype(jnp.int32)     # 0 top, 1 bottom, 2 left, 3 right wall
+    uf = u(10, N, K)
+    side = jnp.floor(uf[0] * 4).astype(jnp.int32)     # 0 top, 1 bottom, 2 left, 3 right wall
     along_rows = side >= 2
     L_al, L_pp = jnp.where(along_rows, ih, iw), jnp.where(along_rows, iw, ih)
-    length = jnp.minimum(_lerp((12, 44), v[1]), L_al - CLEAR).astype(jnp.int32)
-    depth = jnp.minimum(_lerp((7, 40), v[2] ** 2), 0.45 * L_pp).astype(jnp.int32)
-    x = jnp.floor(v[3] * (L_al - length + 1)).astype(jnp.int32)
+    length = jnp.minimum(_lerp((12, 44), uf[1]), L_al - CLEAR).astype(jnp.int32)
+    depth = jnp.minimum(_lerp((7, 40), uf[2] ** 2), 0.45 * L_pp).astype(jnp.int32)
+    x = jnp.floor(uf[3] * (L_al - length + 1)).astype(jnp.int32)
     x = jnp.where(x < CLEAR, 0, x)                   # snap into the corner or keep CLEAR from it
     x = jnp.where(L_al - length - x < CLEAR, L_al - length, x)
     y = jnp.where(side % 2 == 0, 0, L_pp - depth)
     fr0, fr1 = jnp.where(along_rows, x, y), jnp.where(along_rows, x + length, y + depth)
     fc0, fc1 = jnp.where(along_rows, y, x), jnp.where(along_rows, y + depth, x + length)
     flush_ok = (length >= 8) & (depth >= 6)
-    hh, ww = _lerp((10, 30), v[4]).astype(jnp.int32), _lerp((10, 30), v[5]).astype(jnp.int32)
-    sr = CLEAR + jnp.floor(v[6] * (ih - 2 * CLEAR - hh + 1)).astype(jnp.int32)
-    sc = CLEAR + jnp.floor(v[7] * (iw - 2 * CLEAR - ww + 1)).astype(jnp.int32)
+    hh, ww = _lerp((10, 30), uf[4]).astype(jnp.int32), _lerp((10, 30), uf[5]).astype(jnp.int32)
+    sr = CLEAR + jnp.floor(uf[6] * (ih - 2 * CLEAR - hh + 1)).astype(jnp.int32)
+    sc = CLEAR + jnp.floor(uf[7] * (iw - 2 * CLEAR - ww + 1)).astype(jnp.int32)
     island_ok = (ih - 2 * CLEAR - hh >= 0) & (iw - 2 * CLEAR - ww >= 0)
-    island = v[8] < 0.3
+    island = uf[8] < 0.3
     piece = (col(ir0) + jnp.where(island, sr, fr0), col(ir0) + jnp.where(island, sr + hh, fr1),
              col(ic0) + jnp.where(island, sc, fc0), col(ic0) + jnp.where(island, sc + ww, fc1))
-    ok = jnp.where(island, island_ok, flush_ok) & (v[9] < 0.8)
+    ok = jnp.where(island, island_ok, flush_ok) & (uf[9] < 0.8)
     ok &= col(in_tree & (jnp.minimum(ir1 - ir0, ic1 - ic0) >= FURNISH_MIN))
-    far = _gap([q[..., None] for q in piece], [q[None, None] for q in opening]) >= CLEAR
+    far = _gap([e[..., None] for e in piece], [e[None, None] for e in opening]) >= CLEAR
     ok &= jnp.all(far | ~on[None, None], axis=-1)
     keep = []
     for k in range(K):                               # static: pieces of a room keep CLEAR apart
         ok_k = ok[:, k]
         for j in range(k):
-            ok_k &= ~keep[j] | (_gap([q[:, k] for q in piece], [q[:, j] for q in piece]) >= CLEAR)
+            ok_k &= ~keep[j] | (_gap([e[:, k] for e in piece], [e[:, j] for e in piece]) >= CLEAR)
         keep.append(ok_k)
     keep = jnp.stack(keep, 1)
 
-    rect = lambda q: jnp.stack([x.ravel() for x in q], -1).astype(jnp.int32)
+    rect = lambda r: jnp.stack([e.ravel() for e in r], -1).astype(jnp.int32)
     return dict(rooms=rect((r0, r1, c0, c1)), room_on=in_tree, wall=t,
                 openings=rect(opening), opening_on=on, arch=arch,
                 furniture=rect(piece), furniture_on=keep.ravel())
@@ -353,7 +362,8 @@ def paint_floor(layout, key, M) -> Floor:
 
 def generate_floor(key, preset="hm3d", M=None) -> Floor:
     """One procedural floor (jnp arrays) from a PRNG key; ``preset`` (name or FloorPreset) and
-    ``M`` (default: the preset's) are static. vmap over keys for a batch."""
+    ``M`` (default: the preset's) are static. vmap over keys for a batch. An M below the
+    preset's default shrinks the building box to fit (the area then falls below the range)."""
     M = M or _preset(preset).default_M
     layout = lax.optimization_barrier(floor_layout(key, preset, M))  # keeps compiles short
     return paint_floor(layout, jax.random.fold_in(key, 1), M)
@@ -419,9 +429,9 @@ def main(argv=None):
         area = ((c & EXPLORABLE) > 0).sum() * RES**2
         cv2.putText(img, f"{args.split} {args.start + i}: {area:.0f} m2", (8, 24),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 2)
-        tiles.append(cv2.copyMakeBorder(img, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
+        tiles.append(cv2.copyMakeBorder(img, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(255,) * 3))
     ncol = int(np.ceil(np.sqrt(len(tiles))))
-    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % ncol)
+    tiles += [np.full_like(tiles[0], 110)] * (-len(tiles) % ncol)
     grid = np.vstack([np.hstack(tiles[i:i + ncol]) for i in range(0, len(tiles), ncol)])
     cv2.imwrite(args.out, grid)
     print(f"wrote {args.out}: {args.count} {args.preset} floors")

@@ -13,27 +13,36 @@ from envs.sensor import EXPLORED, OBSTACLE, VISITED
 
 
 def raycast(cells, pose, hfov, n_rays, range_cells):
-    """Per-ray DDA; returns (list of seen cells per ray, list of hit cell or None)."""
+    """Per ray, sample by sample (the sensor model of envs/sensor.py); returns (list of seen
+    cells per ray, list of hit cell or None)."""
+    from envs.sensor import SAMPLE_STEP, n_ray_samples
     M = cells.shape[0]
+    S = n_ray_samples(range_cells)
+
+    def blocked(rc):
+        return not (0 <= rc[0] < M and 0 <= rc[1] < M) or bool(cells[rc] & fl.BLOCKED)
+
     seen_all, hits = [], []
-    r0, c0, yaw = (float(v) for v in pose)
-    for theta in yaw + np.linspace(-hfov / 2, hfov / 2, n_rays):
-        dr, dc = math.sin(theta), math.cos(theta)
-        r, c = math.floor(r0), math.floor(c0)
-        sr, sc = (1 if dr >= 0 else -1), (1 if dc >= 0 else -1)
-        ir, ic = 1 / max(abs(dr), 1e-6), 1 / max(abs(dc), 1e-6)
-        tr = ((r + 1 - r0) if dr >= 0 else (r0 - r)) * ir
-        tc = ((c + 1 - c0) if dc >= 0 else (c0 - c)) * ic
-        t, seen, hit = 0.0, [], None
-        while t < range_cells:
-            if not (0 <= r < M and 0 <= c < M) or cells[r, c] & fl.BLOCKED:
-                hit = (r, c)
+    p = np.asarray(pose, np.float32)
+    for theta in np.float32(p[2]) + np.linspace(-hfov / 2, hfov / 2, n_rays, dtype=np.float32):
+        d = np.array([np.sin(theta), np.cos(theta)], np.float32)
+        seen, hit, prev = [], None, None
+        for k in range(S):
+            t = np.float32(k * SAMPLE_STEP)
+            cell = tuple(int(v) for v in np.floor(p[:2] + t * d))
+            if prev is not None and cell[0] != prev[0] and cell[1] != prev[1]:
+                s1, s2 = (cell[0], prev[1]), (prev[0], cell[1])
+                if blocked(s1) or blocked(s2):
+                    hit = s1 if blocked(s1) else s2
+                    if t - SAMPLE_STEP / 2 >= range_cells:
+                        hit = None
+                    break
+            if blocked(cell):
+                hit = cell if t < range_cells else None
                 break
-            seen.append((r, c))
-            if tr < tc:
-                t, r, tr = tr, r + sr, tr + ir
-            else:
-                t, c, tc = tc, c + sc, tc + ic
+            if t < range_cells and cell != prev:
+                seen.append(cell)
+            prev = cell
         seen_all.append(seen)
         hits.append(hit)
     return seen_all, hits
@@ -160,48 +169,66 @@ class NumpyWorld:
         belief = self.sense(np.zeros(cells.shape, np.uint8), cells, pose)
         return dict(pose=pose, belief=belief, path_length=0.0, frame=0)
 
-    def step(self, s, cells, action):
+    def blocked(self, s):
         c, w = self.c, self.w
-        L = c.L
-        tl = np.floor(s["pose"][:2]).astype(int) - L // 2
-        a = np.clip(np.asarray(action, np.float64), 0.0, L - 1e-3)
-        goal = tl + np.array([a[1], a[0]])
-        r_f = frontier_reward(goal_frontier_distance(s["belief"], goal, c.d_max), c.d_min, c.d_max)
+        b = coarse_blocked(crop((s["belief"] & OBSTACLE) > 0, s["window"], c.L, True),
+                           c.plan_stride, w.plan_offsets)
+        q = np.floor((s["pose"][:2] - s["window"]) / c.plan_stride).astype(int)
+        b[max(q[0] - 1, 0):q[0] + 2, max(q[1] - 1, 0):q[1] + 2] = False
+        return b | s["bumped"]
+
+    def source(self, s):
+        c = self.c
+        return soft_source((self.w.P, self.w.P), (s["goal"] - s["window"]) / c.plan_stride,
+                           c.plan_goal_weight)
+
+    def frame(self, s, cells):
+        """One frame: planner sweeps, the action that follows the field, the move, the sensing.
+        ``s`` holds EnvState's fields as numpy arrays (pose, belief, field, bumped, window, goal,
+        path_length, frame)."""
+        c, w = self.c, self.w
+        s = {k: np.array(v) for k, v in s.items()}
+        field = relax(s["field"], self.blocked(s), self.source(s), c.plan_iters)
+        pose = s["pose"].astype(np.float64)
+        q = (pose[:2] - s["window"]) / c.plan_stride
+        act, _, stg = follow(field, q, pose[2], self.ring, self.ring_angles, w.turn)
+        yaw = pose[2] + (w.turn if act == LEFT else -w.turn if act == RIGHT else 0.0)
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        target = pose[:2] + (w.forward_cells * np.array([math.sin(yaw), math.cos(yaw)])
+                             if act == FORWARD else 0.0)
+        mid = 0.5 * (target + pose[:2])
+        ok = all(cells[int(math.floor(p[0])), int(math.floor(p[1]))] & fl.NAVIGABLE
+                 for p in (target, mid))
+        new = target if ok else pose[:2]
+        if act == FORWARD and not ok:
+            for p in ((target - s["window"]) / c.plan_stride, stg):
+                br, bc = int(math.floor(p[0])), int(math.floor(p[1]))
+                if 0 <= br < w.P and 0 <= bc < w.P:
+                    s["bumped"][br, bc] = True
+        s["path_length"] = s["path_length"] + float(np.linalg.norm(new - pose[:2])) * c.cell_size
+        s["pose"] = np.array([new[0], new[1], yaw])
+        s["belief"] = self.sense(s["belief"], cells, s["pose"])
+        s["field"], s["frame"] = field, s["frame"] + 1
+        return s, act
+
+    def begin(self, s, action):
+        """The start of a global step: the goal, the planning window, r_f."""
+        c = self.c
+        s = dict(s)
+        tl = np.floor(s["pose"][:2]).astype(int) - c.L // 2
+        a = np.clip(np.asarray(action, np.float64), 0.0, c.L - 1e-3)
+        s["goal"], s["window"] = tl + np.array([a[1], a[0]]), tl
+        s["bumped"] = np.zeros((self.w.P, self.w.P), bool)
+        r_f = frontier_reward(goal_frontier_distance(s["belief"], s["goal"], c.d_max), c.d_min, c.d_max)
+        s["field"] = np.where(self.blocked(s), BIG, self.source(s))
+        return s, r_f
+
+    def step(self, s, cells, action):
+        """One global step from a state dict; returns (state, reward)."""
+        c = self.c
         explored0 = ((s["belief"] & EXPLORED) > 0).sum()
-        g = (goal - tl) / c.plan_stride
-        source = soft_source((w.P, w.P), g, c.plan_goal_weight)
-
-        bumped = np.zeros((w.P, w.P), bool)
-
-        def blocked_of(belief):
-            b = coarse_blocked(crop((belief & OBSTACLE) > 0, tl, L, True), c.plan_stride,
-                               w.plan_offsets)
-            q = np.floor((pose[:2] - tl) / c.plan_stride).astype(int)
-            b[max(q[0] - 1, 0):q[0] + 2, max(q[1] - 1, 0):q[1] + 2] = False
-            return b | bumped
-        pose, belief, plen = s["pose"].copy(), s["belief"], s["path_length"]
-        field = np.where(blocked_of(s["belief"]), BIG, source)
+        s, r_f = self.begin(s, action)
         for _ in range(c.frames_per_goal):
-            field = relax(field, blocked_of(belief), source, c.plan_iters)
-            q = (pose[:2] - tl) / c.plan_stride
-            act, _, stg = follow(field, q, pose[2], self.ring, self.ring_angles, w.turn)
-            yaw = pose[2] + (w.turn if act == LEFT else -w.turn if act == RIGHT else 0.0)
-            yaw = math.atan2(math.sin(yaw), math.cos(yaw))
-            target = pose[:2] + (w.forward_cells * np.array([math.sin(yaw), math.cos(yaw)])
-                                 if act == FORWARD else 0.0)
-            mid = 0.5 * (target + pose[:2])
-            ok = all(cells[int(math.floor(p[0])), int(math.floor(p[1]))] & fl.NAVIGABLE
-                     for p in (target, mid))
-            new = target if ok else pose[:2]
-            if act == FORWARD and not ok:
-                for p in ((target - tl) / c.plan_stride, stg):
-                    br, bc = int(math.floor(p[0])), int(math.floor(p[1]))
-                    if 0 <= br < w.P and 0 <= bc < w.P:
-                        bumped[br, bc] = True
-            plen += float(np.linalg.norm(new - pose[:2])) * c.cell_size
-            pose = np.array([new[0], new[1], yaw])
-            belief = self.sense(belief, cells, pose)
-        explored = ((belief & EXPLORED) > 0).sum()
-        r_g = (explored - explored0) * c.cell_size ** 2 * c.area_scale
-        s = dict(pose=pose, belief=belief, path_length=plen, frame=s["frame"] + c.frames_per_goal)
+            s, _ = self.frame(s, cells)
+        r_g = (((s["belief"] & EXPLORED) > 0).sum() - explored0) * c.cell_size ** 2 * c.area_scale
         return s, r_g + c.frontier_weight * r_f

@@ -134,8 +134,7 @@ class World:
             cells, pose, self.hfov, self.config.n_rays, self.range_cells,
             self.config.depth_noise_m / self.config.cell_size, key)
         belief = sensor.update_belief(belief, seen, seen_ok, hit, hit_ok)
-        r, c = jnp.floor(pose[0]).astype(jnp.int32), jnp.floor(pose[1]).astype(jnp.int32)
-        return belief.at[r, c].set(belief[r, c] | VISITED)
+        return sensor.mark_visited(belief, pose)
 
     def local_top_left(self, pose):
         return jnp.floor(pose[:2]).astype(jnp.int32) - self.config.L // 2

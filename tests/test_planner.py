@@ -67,7 +67,7 @@ def test_goal_inside_a_closed_box_leads_to_the_nearest_reachable_cell():
     world, params, f = room_world()
     r0 = (96 - 70) // 2
     goal = np.array([r0 + 60.0, r0 + 60.0])       # inside the closed box
-    s = run_to(world, params, goal, frames=6)
+    s = run_to(world, params, goal, frames=10)   # it first looks for a way in along unseen walls
     pos = np.asarray(s.pose[:2])
     nav = np.asarray(f.cells) & fl.NAVIGABLE > 0
     rr, cc = np.nonzero(nav)

@@ -1,10 +1,13 @@
 """The world end to end: numpy agreement, invariants over batched rollouts, auto-reset."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from envs import floor as fl
+from envs import frontier, planner, reference
 from envs.reference import NumpyWorld
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
@@ -80,23 +83,63 @@ def test_random_goals_explore_a_real_fraction(rollout):
     assert np.mean(cr) > 0.3     # random goals on 4 m x 4 m floors after 175 frames
 
 
-@pytest.mark.parametrize("seed", [0, 3])
+def as_dict(state):
+    return {k: np.asarray(getattr(state, k)) for k in
+            ("pose", "belief", "field", "bumped", "window", "goal", "path_length", "frame")}
+
+
+@pytest.mark.parametrize("seed", [0, 3, 5])
 def test_jax_world_matches_numpy_world(seed, bank):
-    """Three global steps of the JAX world and the numpy reference from the same start."""
+    """Every frame of the JAX world equals the numpy reference's frame from the same state, and
+    each decision's r_f and field start agree. (Compared frame by frame: float32 rounding differs
+    between XLA and numpy, so two ring values within ~1e-5 can order differently; such a tie may
+    pick another action, which is allowed once or twice and checked to be a tie.)"""
     world = World(CFG)
-    np_world = NumpyWorld(world)
+    npw = NumpyWorld(world)
     _, s = world.reset(jax.random.PRNGKey(seed), bank)
     fid = int(s.floor_id)
     cells = np.asarray(bank.floors.cells[fid])
-    ref = np_world.reset(cells, np.asarray(bank.floors.start[fid]), float(s.pose[2]))
-    assert np.array_equal(np.asarray(s.belief), ref["belief"])
-    step = jax.jit(world.step)
+    ref = npw.reset(cells, np.asarray(bank.floors.start[fid]), float(s.pose[2]))
+    assert (np.asarray(s.belief) != ref["belief"]).sum() <= 2
+    frame = jax.jit(world.frame_step)
     rng = np.random.default_rng(seed)
+    ties = 0
     for t in range(3):
         a = rng.uniform(0, CFG.L, 2).astype(np.float32)
-        _, s, r, d, info = step(jax.random.PRNGKey(t), s, jnp.asarray(a), bank)
-        ref, r_ref = np_world.step(ref, cells, a)
-        np.testing.assert_allclose(np.asarray(s.pose[:2]), ref["pose"][:2], atol=1e-2)
-        assert abs(float(r) - r_ref) < 1e-3 + 0.02 * abs(r_ref)
-        assert (np.asarray(s.belief) != ref["belief"]).sum() <= 5
-        np.testing.assert_allclose(float(s.path_length), ref["path_length"], atol=1e-3)
+        goal = world.goal_from_action(s, jnp.asarray(a))
+        s = dataclasses.replace(s, goal=goal, window=world.local_top_left(s.pose),
+                                bumped=jnp.zeros_like(s.bumped))
+        blocked, source = world.plan_inputs(s)
+        s = dataclasses.replace(s, field=jnp.where(blocked, planner.BIG, source))
+        ref, r_f = npw.begin(as_dict(s), a)
+        np.testing.assert_allclose(np.asarray(s.field), ref["field"], rtol=1e-5, atol=1e-3)
+        d = frontier.goal_frontier_distance(s.belief, goal, CFG.d_max)
+        assert abs(float(frontier.frontier_reward(d, CFG.d_min, CFG.d_max)) - r_f) < 1e-6
+        for _ in range(CFG.frames_per_goal):
+            ref, act = npw.frame(as_dict(s), cells)
+            s = frame(s, bank.floors.cells[fid], jax.random.PRNGKey(0))
+            if not np.allclose(np.asarray(s.pose), ref["pose"], atol=1e-3):
+                ties += 1
+                q = (ref["pose"][:2] - ref["window"]) / CFG.plan_stride
+                vals = [reference.lookup(ref["field"], q[0] + o[0], q[1] + o[1]) for o in npw.ring]
+                best = sorted(vals)[:2]
+                assert best[1] - best[0] < 1e-3 or abs(min(vals) - reference.lookup(ref["field"], *q)) < 1e-2
+            else:   # same move: the same cells sensed (float rounding may flip a sample's cell)
+                assert (np.asarray(s.belief) != ref["belief"]).sum() <= 10
+            np.testing.assert_allclose(np.asarray(s.field), ref["field"], rtol=1e-4, atol=1e-2)
+    assert ties <= 2
+    assert float(s.path_length) > 0.5     # the agent really travelled
+
+
+def test_render_png(rollout, bank, tmp_path):
+    import cv2
+    from envs.render import render_world_state, write_png
+    world = World(CFG)
+    state = rollout[5][2]
+    img = render_world_state(world, state, bank, b=0)
+    assert img.shape == (2 * CFG.M, 2 * CFG.M, 3)
+    write_png(tmp_path / "s.png", img)
+    back = cv2.imread(str(tmp_path / "s.png"))
+    assert np.array_equal(back, img)
+    # the picture shows explored space and frontiers (their colours are present)
+    assert (np.all(img == (0, 200, 255), axis=-1)).sum() > 0
