@@ -33,6 +33,8 @@ def machine():
 
 
 def commit():
+    if os.environ.get("BENCH_COMMIT"):
+        return os.environ["BENCH_COMMIT"]
     try:
         return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
     except Exception:
@@ -137,16 +139,25 @@ def main(argv=None):
     ap.add_argument("--floors", type=int, default=64, help="floors in the bank")
     ap.add_argument("--numpy-steps", type=int, default=1)
     ap.add_argument("--no-append", action="store_true")
+    ap.add_argument("--rows", default="BENCHMARKS.md", help="file the table rows are appended to")
     ap.add_argument("--profile", type=int, default=0, help="also time the parts at this batch size")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a WorldConfig override (repeatable), e.g. --set plan_iters=4")
     a = ap.parse_args(argv)
-    world = World(WorldConfig(L=a.L, M=a.M))
+    import dataclasses
+    over = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        over[k] = type(getattr(WorldConfig(), k))(v)
+    world = World(dataclasses.replace(WorldConfig(L=a.L, M=a.M), **over))
     t0 = time.perf_counter()
     floors = generate_split("hm3d", "train", 0, a.floors, M=a.M)
     jax.block_until_ready(floors)
     gen_s = time.perf_counter() - t0
     params = EnvParams.from_floors(floors)
     date, sha, mach = datetime.date.today().isoformat(), commit(), machine()
-    cfg = f"L={a.L} M={a.M} rays={world.config.n_rays} plan_iters={world.config.plan_iters}"
+    cfg = f"L={a.L} M={a.M} rays={world.config.n_rays} plan_iters={world.config.plan_iters}" + \
+        "".join(f" {kv}" for kv in a.set if not kv.startswith(("n_rays", "plan_iters")))
     rows = []
     print(f"{mach}: {a.floors} hm3d floors generated in {gen_s:.1f} s (incl. compile)")
     ref = bench_numpy(world, params, a.numpy_steps)
@@ -165,7 +176,7 @@ def main(argv=None):
         for k, v in profile(world, params, a.profile).items():
             print(f"  {k:28s} {v:9.2f} ms")
     if not a.no_append:
-        append_rows(rows)
+        append_rows(rows, a.rows)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ def eikonal_update(u):
     return jnp.where(hi - lo >= 1.0, lo + 1.0, two)
 
 
-def relax(u, blocked, source, iters):
+def relax(u, blocked, source, iters, unroll=1):
     """``iters`` Jacobi sweeps of u = min(source, eikonal_update(u)), blocked cells at BIG.
 
     A cell whose neighbours no longer support its value (a path through it was cut by a newly
@@ -41,7 +41,7 @@ def relax(u, blocked, source, iters):
     def body(_, u):
         t = jnp.minimum(source, eikonal_update(u))
         return jnp.where(blocked, BIG, jnp.where(t > u + 1e-3, source, t))
-    return jax.lax.fori_loop(0, iters, body, u)
+    return jax.lax.fori_loop(0, iters, body, u, unroll=unroll)
 
 
 def soft_source(shape, goal, goal_weight):

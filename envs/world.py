@@ -45,6 +45,7 @@ class WorldConfig:
     depth_noise_m: float = 0.0    # std of Gaussian depth noise (m)
     plan_stride: int = 2          # planner cell = plan_stride x cell_size
     plan_iters: int = 8           # Jacobi sweeps of the Eikonal field per frame
+    plan_unroll: int = 1          # sweeps per loop iteration (lets XLA fuse consecutive sweeps)
     plan_goal_weight: float = 20.0  # soft-source weight (detour ratio beyond which a goal counts as unreachable)
     plan_dirs: int = 24           # directions on the planner's look-ahead ring
     d_min: float = 10.0           # D_min (cells); 10 makes r_f continuous
@@ -211,7 +212,7 @@ class World:
     def frame_step(self, state, cells, key):
         c = self.config
         blocked, source = self.plan_inputs(state)
-        field = planner.relax(state.field, blocked, source, c.plan_iters)
+        field = planner.relax(state.field, blocked, source, c.plan_iters, c.plan_unroll)
         q = (state.pose[:2] - state.window) / c.plan_stride
         action, _, stg = planner.follow(field, q, state.pose[2], self.ring, self.ring_angles, self.turn)
         yaw = state.pose[2] + jnp.where(action == planner.LEFT, self.turn,

@@ -1,0 +1,80 @@
+"""Run configuration: defaults, YAML files and ``key=value`` overrides, strictly checked."""
+import dataclasses
+
+import yaml
+
+from envs.world import WorldConfig
+from lite_jax.ppo import PPOConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    policy: str = "lite2d"
+    preset: str = "small"          # procedural floors of envs.procedural.PRESETS
+    floors: int = 64               # floors in the bank, regenerated from fresh seeds
+    refresh_every: int = 10        # iterations between bank refreshes
+    iterations: int = 60
+    lr: float = 3e-4
+    max_grad_norm: float = 0.5
+    seed: int = 0
+    eval_floors: int = 16          # held-out 'val' floors for the final comparison
+    checkpoint_every: int = 20
+
+
+SECTIONS = {"world": WorldConfig, "ppo": PPOConfig, "train": TrainConfig}
+
+
+def _coerce(key, value, default):
+    t = type(default)
+    try:
+        if t is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "1", "yes"):
+                    return True
+                if value.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError
+            return bool(value)
+        return t(value) if not isinstance(value, t) else value
+    except (TypeError, ValueError):
+        raise ValueError(f"config key {key!r}: expected {t.__name__}, got {value!r}") from None
+
+
+def load_config(path=None, overrides=()):
+    """{section: dataclass} from defaults, an optional YAML file and ``section.key=value`` strings."""
+    raw = {s: {} for s in SECTIONS}
+    if path is not None:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
+        for s, vals in data.items():
+            if s not in SECTIONS:
+                raise ValueError(f"{path}: unknown section {s!r}; valid: {', '.join(SECTIONS)}")
+            if not isinstance(vals, dict):
+                raise ValueError(f"{path}: section {s!r} must be a mapping")
+            raw[s].update(vals)
+    for o in overrides:
+        if "=" not in o:
+            raise ValueError(f"override {o!r}: expected section.key=value")
+        k, v = o.split("=", 1)
+        if "." not in k:
+            raise ValueError(f"override {o!r}: expected section.key=value (sections: {', '.join(SECTIONS)})")
+        s, name = k.split(".", 1)
+        if s not in SECTIONS:
+            raise ValueError(f"override {o!r}: unknown section {s!r}; valid: {', '.join(SECTIONS)}")
+        raw[s][name] = yaml.safe_load(v) if v else v
+    out = {}
+    for s, cls in SECTIONS.items():
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for k in raw[s]:
+            if k not in fields:
+                raise ValueError(f"unknown config key {s}.{k}; valid: {', '.join(fields)}")
+        defaults = cls()
+        vals = {k: _coerce(f"{s}.{k}", v, getattr(defaults, k)) for k, v in raw[s].items()}
+        out[s] = cls(**vals)
+    return out
+
+
+def to_dict(cfg):
+    return {s: dataclasses.asdict(c) for s, c in cfg.items()}

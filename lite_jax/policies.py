@@ -1,0 +1,193 @@
+"""Exploration policies pi_theta(a_t | o_t): LITE-2D (paper V-B), its ablations, and ANS Global.
+
+Every policy maps ONE observation to (mean [2], log_std [2], value []):
+  maps:        uint8 [8, L, L] in {0, 1}: local (obstacle, explored, position, trail), then the same
+               four of the global map max-pooled to L x L (envs.world.Observation); cast to the
+               parameters' dtype (float32).
+  orientation: int32 [] heading in 5-degree bins, 0..71.
+The action a_t is a global goal (x, y) = (col, row) in the local L x L map. The policy gives a
+diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
+sample to the map (as ANS does). PPO takes the log-prob (``normal_log_prob``) of u, not of the
+squashed goal, so no change-of-variables term is needed. log_std is a learnable,
+state-independent vector (PPO convention), initialised at 0.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+
+from envs.pytree import pytree_dataclass, static_field
+from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock, jit_init,
+                         max_pool2d, orthogonal)
+
+N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
+N_ORIENTATIONS = 72   # 5-degree heading bins
+
+
+# --- the Normal over pre-squash goals ---------------------------------------------------------
+def goal_from_sample(u, L):
+    """Pre-squash sample u [..., 2] -> goal (x, y) in [0, L) local-map cells (float32)."""
+    return jnp.clip(jax.nn.sigmoid(u) * L, 0.0, L - 1e-3)   # float32 sigmoid saturates at 1
+
+
+def normal_log_prob(u, mean, log_std):
+    """log N(u; mean, exp(log_std)^2), summed over the 2 goal coordinates."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def normal_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * (1.0 + math.log(2 * math.pi)), axis=-1)
+
+
+def _mlp(layers, x):
+    """Linear layers with ReLU between them (none after the last)."""
+    for layer in layers[:-1]:
+        x = jax.nn.relu(layer(x))
+    return layers[-1](x)
+
+
+def _heads(key, d_in, hidden):
+    """Goal-generation head: two fully connected branches, goal mean (2) and value (1)."""
+    k = jax.random.split(key, 4)
+    h = orthogonal(math.sqrt(2))
+    actor = (Linear.init(k[0], d_in, hidden, h), Linear.init(k[1], hidden, 2, orthogonal(0.01)))
+    critic = (Linear.init(k[2], d_in, hidden, h), Linear.init(k[3], hidden, 1, orthogonal(1.0)))
+    return actor, critic
+
+
+# --- LITE-2D -----------------------------------------------------------------------------------
+@pytree_dataclass
+class Lite2D:
+    """CNN feature extractor -> P^2 tokens + positional embedding -> transformer encoder -> mean pool
+    (+ orientation embedding) -> goal-generation head. P = L / 16 (P^2 = 225 at L = 240).
+
+    attention=False (LITE-2D w.o. Attention): the C x P x P features are flattened into a fully
+    connected layer instead of tokens + encoder. orientation=False (w.o. Orientation): no
+    orientation embedding in the head.
+    """
+    cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
+    patch: Linear | None   # token projection C -> d
+    pos_embed: jax.Array | None  # learnable positional embedding [P^2, d]
+    blocks: tuple          # transformer encoder (TransformerBlock x depth)
+    norm: LayerNorm | None  # final LayerNorm before mean pooling
+    flat: Linear | None    # w.o. Attention: P^2 C -> d
+    orient: Embedding | None  # orientation embedding [72, d_o]
+    actor: tuple           # goal branch -> mean [2]
+    critic: tuple          # value branch -> V(s)
+    log_std: jax.Array     # [2]
+    attention: bool = static_field(default=True)
+    orientation: bool = static_field(default=True)
+
+    @staticmethod
+    @jit_init
+    def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
+             d_orient=8, hidden=256, attention=True, orientation=True):
+        keys = iter(jax.random.split(key, len(channels) + depth + 5))
+        c_in = (N_CHANNELS,) + tuple(channels[:-1])
+        cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
+                    for a, b in zip(c_in, channels))
+        P, _, C = jax.eval_shape(Lite2D._features_of, cnn,
+                                 jax.ShapeDtypeStruct((N_CHANNELS, L, L), jnp.uint8)).shape
+        patch = pos = norm = flat = None
+        blocks = ()
+        if attention:
+            patch = Linear.init(next(keys), C, d)
+            pos = 0.02 * jax.random.normal(next(keys), (P * P, d), jnp.float32)
+            blocks = tuple(TransformerBlock.init(next(keys), d, heads, mlp_ratio)
+                           for _ in range(depth))
+            norm = LayerNorm.init(None, d)
+        else:
+            flat = Linear.init(next(keys), P * P * C, d, orthogonal(math.sqrt(2)))
+        orient = Embedding.init(next(keys), N_ORIENTATIONS, d_orient) if orientation else None
+        actor, critic = _heads(next(keys), d + (d_orient if orientation else 0), hidden)
+        return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
+                      jnp.zeros((2,), jnp.float32), attention, orientation)
+
+    @staticmethod
+    def _features_of(cnn, maps):
+        x = maps.astype(cnn[0].weight.dtype).transpose(1, 2, 0)   # CHW -> HWC
+        for conv in cnn:
+            x = jax.nn.relu(conv(x))
+        return x
+
+    def features(self, maps):
+        """CNN features [P, P, C] of the stacked map [8, L, L]."""
+        return Lite2D._features_of(self.cnn, maps)
+
+    def encode(self, maps):
+        f = self.features(maps)
+        if not self.attention:
+            return jax.nn.relu(self.flat(f.reshape(-1)))
+        tokens = self.patch(f.reshape(-1, f.shape[-1])) + self.pos_embed   # [P^2, d]
+        for block in self.blocks:
+            tokens = block(tokens)
+        return self.norm(tokens).mean(0)                                     # mean pool -> [d]
+
+    def __call__(self, maps, orientation):
+        h = self.encode(maps)
+        if self.orientation:
+            h = jnp.concatenate([h, self.orient(orientation)])
+        return _mlp(self.actor, h), self.log_std, _mlp(self.critic, h)[0]
+
+
+# --- ANS Global policy (Chaplot et al. 2020), the paper's learned baseline ------------------------
+@pytree_dataclass
+class AnsGlobal:
+    """Active Neural SLAM's Global_Policy: MaxPool(2), conv32, MaxPool, conv64, MaxPool, conv128,
+    MaxPool, conv64, conv32 (3x3, stride 1, ReLU), flatten, concat orientation embedding 72 x 8,
+    FC hidden (256) + ReLU, FC 256 + ReLU, then the actor (2-d Normal) and critic (1) heads."""
+    convs: tuple         # 5 Conv2d
+    orient: Embedding    # [72, 8]
+    linear1: Linear      # 32 (L/16)^2 + 8 -> hidden
+    linear2: Linear      # hidden -> 256
+    actor: Linear        # 256 -> mean [2]
+    critic: Linear       # 256 -> V(s)
+    log_std: jax.Array   # [2]
+
+    POOL_BEFORE = (True, True, True, True, False)   # MaxPool2d(2) before each conv
+
+    @staticmethod
+    @jit_init
+    def init(key, L, hidden=256):
+        k = jax.random.split(key, 10)
+        chans = (N_CHANNELS, 32, 64, 128, 64, 32)
+        convs = tuple(Conv2d.init(k[i], chans[i], chans[i + 1], 3, 1, 1) for i in range(5))
+        n_flat = math.prod(jax.eval_shape(AnsGlobal._features_of, convs, jax.ShapeDtypeStruct(
+            (N_CHANNELS, L, L), jnp.uint8)).shape)
+        h = orthogonal(math.sqrt(2))
+        return AnsGlobal(convs, Embedding.init(k[5], N_ORIENTATIONS, 8),
+                         Linear.init(k[6], n_flat + 8, hidden, h), Linear.init(k[7], hidden, 256, h),
+                         Linear.init(k[8], 256, 2, orthogonal(0.01)),
+                         Linear.init(k[9], 256, 1, orthogonal(1.0)), jnp.zeros((2,), jnp.float32))
+
+    @staticmethod
+    def _features_of(convs, maps):
+        x = maps.astype(convs[0].weight.dtype).transpose(1, 2, 0)   # CHW -> HWC
+        for conv, pool in zip(convs, AnsGlobal.POOL_BEFORE):
+            x = jax.nn.relu(conv(max_pool2d(x) if pool else x))
+        return x
+
+    def features(self, maps):
+        return AnsGlobal._features_of(self.convs, maps)
+
+    def __call__(self, maps, orientation):
+        x = jnp.concatenate([self.features(maps).reshape(-1), self.orient(orientation)])
+        x = jax.nn.relu(self.linear2(jax.nn.relu(self.linear1(x))))
+        return self.actor(x), self.log_std, self.critic(x)[0]
+
+
+# --- factory ------------------------------------------------------------------------------------
+POLICIES = {
+    "lite2d": lambda key, L, **kw: Lite2D.init(key, L, **kw),
+    "lite2d_no_attention": lambda key, L, **kw: Lite2D.init(key, L, attention=False, **kw),
+    "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
+    "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
+}
+
+
+def make_policy(name, key, L, **kw):
+    """A policy by name (the rows of Tables I and II); kw go to its init."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+    return POLICIES[name](key, L, **kw)
