@@ -45,7 +45,6 @@ class WorldConfig:
     depth_noise_m: float = 0.0    # std of Gaussian depth noise (m)
     plan_stride: int = 2          # planner cell = plan_stride x cell_size
     plan_iters: int = 8           # Jacobi sweeps of the Eikonal field per frame
-    plan_unroll: int = 1          # sweeps per loop iteration (lets XLA fuse consecutive sweeps)
     plan_goal_weight: float = 20.0  # soft-source weight (detour ratio beyond which a goal counts as unreachable)
     plan_dirs: int = 24           # directions on the planner's look-ahead ring
     d_min: float = 10.0           # D_min (cells); 10 makes r_f continuous
@@ -212,7 +211,8 @@ class World:
     def frame_step(self, state, cells, key):
         c = self.config
         blocked, source = self.plan_inputs(state)
-        field = planner.relax(state.field, blocked, source, c.plan_iters, c.plan_unroll)
+        # unrolled: XLA fuses the frame's sweeps (1.4x faster on an H100, BENCHMARKS.md)
+        field = planner.relax(state.field, blocked, source, c.plan_iters, unroll=c.plan_iters)
         q = (state.pose[:2] - state.window) / c.plan_stride
         action, _, stg = planner.follow(field, q, state.pose[2], self.ring, self.ring_angles, self.turn)
         yaw = state.pose[2] + jnp.where(action == planner.LEFT, self.turn,
