@@ -9,7 +9,9 @@ The action a_t is a global goal (x, y) = (col, row) in the local L x L map. The 
 diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
 sample to the map (as ANS does). PPO takes the log-prob (``normal_log_prob``) of u, not of the
 squashed goal, so no change-of-variables term is needed. log_std is a learnable,
-state-independent vector (PPO convention), initialised at 0.
+state-independent vector (PPO convention), initialised at log(pi / sqrt 3): the std of the
+logistic distribution, whose sigmoid is uniform, so an untrained policy spreads its goals over
+the local map about as the random-goal explorer does.
 """
 import math
 
@@ -22,6 +24,7 @@ from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock,
 
 N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
 N_ORIENTATIONS = 72   # 5-degree heading bins
+LOG_STD_INIT = math.log(math.pi / math.sqrt(3.0))
 
 
 # --- the Normal over pre-squash goals ---------------------------------------------------------
@@ -102,7 +105,7 @@ class Lite2D:
         orient = Embedding.init(next(keys), N_ORIENTATIONS, d_orient) if orientation else None
         actor, critic = _heads(next(keys), d + (d_orient if orientation else 0), hidden)
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
-                      jnp.zeros((2,), jnp.float32), attention, orientation)
+                      jnp.full((2,), LOG_STD_INIT, jnp.float32), attention, orientation)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -159,7 +162,7 @@ class AnsGlobal:
         return AnsGlobal(convs, Embedding.init(k[5], N_ORIENTATIONS, 8),
                          Linear.init(k[6], n_flat + 8, hidden, h), Linear.init(k[7], hidden, 256, h),
                          Linear.init(k[8], 256, 2, orthogonal(0.01)),
-                         Linear.init(k[9], 256, 1, orthogonal(1.0)), jnp.zeros((2,), jnp.float32))
+                         Linear.init(k[9], 256, 1, orthogonal(1.0)), jnp.full((2,), LOG_STD_INIT, jnp.float32))
 
     @staticmethod
     def _features_of(convs, maps):

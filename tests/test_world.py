@@ -143,3 +143,19 @@ def test_render_png(rollout, bank, tmp_path):
     assert np.array_equal(back, img)
     # the picture shows explored space and frontiers (their colours are present)
     assert (np.all(img == (0, 200, 255), axis=-1)).sum() > 0
+
+
+def test_depth_noise_changes_the_map_but_keeps_the_invariants(bank):
+    import dataclasses as dc
+    clean, noisy = World(CFG), World(dc.replace(CFG, depth_noise_m=0.05))
+    cells = np.asarray(bank.floors.cells)
+    beliefs = []
+    for world in (clean, noisy):
+        obs, s = world.reset(jax.random.PRNGKey(2), bank)
+        step = jax.jit(world.step)
+        for t in range(3):
+            obs, s, r, d, info = step(jax.random.PRNGKey(t), s, jnp.array([10.0, 40.0]), bank)
+            assert np.isfinite(float(r)) and 0 <= float(info["coverage_ratio"]) <= 1
+            assert cells[int(s.floor_id), int(s.pose[0]), int(s.pose[1])] & fl.NAVIGABLE
+        beliefs.append(np.asarray(s.belief))
+    assert (beliefs[0] != beliefs[1]).sum() > 0
