@@ -7,9 +7,12 @@
 At the end the policy and the random-goal explorer run one episode on each of the same held-out
 'val' floors, and the script says whether the policy covers more.
 """
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # XLA's CPU QR (orthogonal init) oversubscribes
+
 import argparse
 import json
-import os
 import sys
 import time
 

@@ -60,11 +60,11 @@ def make_rollout(world, steps):
 def bench_world(world, params, B, steps):
     keys = jax.random.split(jax.random.PRNGKey(0), B)
     _, state = jax.jit(jax.vmap(world.reset, (0, None)))(keys, params)
-    run = make_rollout(world, steps)
     t0 = time.perf_counter()
-    out = run(jax.random.PRNGKey(1), state, params)
-    jax.block_until_ready(out)
+    run = make_rollout(world, steps).lower(jax.random.PRNGKey(1), state, params).compile()
     compile_s = time.perf_counter() - t0
+    out = run(jax.random.PRNGKey(1), state, params)    # warm-up: first episodes under way
+    jax.block_until_ready(out)
     t0 = time.perf_counter()
     out = run(jax.random.PRNGKey(2), out[0], params)
     jax.block_until_ready(out)

@@ -5,6 +5,7 @@ import os
 import tempfile
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -36,6 +37,15 @@ def save(path, tree, meta=None):
     _atomic_write(path + ".json", lambda f: f.write(text))
 
 
+def load_meta(path):
+    """The JSON metadata beside a checkpoint ({} if there is none)."""
+    meta_path = path + ".json"
+    if not os.path.exists(meta_path):
+        return {}
+    with open(meta_path) as f:
+        return json.load(f)
+
+
 def load(path, like):
     """Leaves of ``path`` into the structure of ``like``; shapes and dtypes must match."""
     want = _flat(like)
@@ -51,7 +61,5 @@ def load(path, like):
             if a.shape != ref.shape or a.dtype != ref.dtype:
                 raise ValueError(f"{path}: {k}: expected {ref.dtype}{list(ref.shape)}, "
                                  f"found {a.dtype}{list(a.shape)}")
-            out.append(a)
-    meta_path = path + ".json"
-    meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {}
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), out), meta
+            out.append(jnp.asarray(a))
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), out), load_meta(path)

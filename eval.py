@@ -1,0 +1,90 @@
+"""Evaluate explorers on held-out floors and print the paper's Table I columns (CR, CA, APL, SR).
+
+  python eval.py                                    # random goals (+ a policy if --checkpoint)
+  python eval.py --checkpoint runs/lite2d-.../policy.npz --preset small --floors 32
+
+This is the first slice of the baselines issue: the random-goal explorer and learned policies
+from checkpoints, on procedural test floors. Frontier baselines, RH-NBV, real-map folders and the
+figures come with that issue.
+"""
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.procedural import PRESETS, generate_split
+from envs.world import EnvParams, World, WorldConfig
+from lite_jax import checkpoint
+from lite_jax.policies import POLICIES, goal_from_sample, make_policy
+from lite_jax.rollout import random_goals, run_episodes
+
+
+def learned_goals(policy, L):
+    def choose(key, obs):
+        mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
+        return goal_from_sample(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), L)
+    return choose
+
+
+def row(name, info):
+    cr, ca = np.asarray(info["coverage_ratio"]), np.asarray(info["coverage_area"])
+    apl, sr = np.asarray(info["apl"]), np.asarray(info["success"])
+    return (f"| {name} | {100 * cr.mean():.1f} ± {100 * cr.std():.1f} | {ca.mean():.1f} ± {ca.std():.1f} "
+            f"| {apl.mean():.3f} ± {apl.std():.3f} | {100 * sr.mean():.1f} |"), \
+        dict(method=name, CR=float(cr.mean()), CA=float(ca.mean()), APL=float(apl.mean()), SR=float(sr.mean()))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", help="a policy.npz written by train.py")
+    ap.add_argument("--preset", default=None, help=f"procedural floors: {', '.join(PRESETS)}")
+    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ap.add_argument("--floors", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="also write the rows here")
+    a = ap.parse_args(argv)
+    world_cfg, policy, name = WorldConfig(L=120, M=240, episode_frames=500), None, None
+    preset = a.preset or "small"
+    if a.checkpoint:
+        if not os.path.exists(a.checkpoint):
+            sys.exit(f"eval.py: checkpoint {a.checkpoint} does not exist")
+        meta = checkpoint.load_meta(a.checkpoint)
+        name = meta.get("policy")
+        if name not in POLICIES:
+            sys.exit(f"eval.py: {a.checkpoint}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+        world_cfg = WorldConfig(**meta["config"]["world"])
+        preset = a.preset or meta["config"]["train"]["preset"]
+        like = make_policy(name, jax.random.PRNGKey(0), world_cfg.L)
+        policy, _ = checkpoint.load(a.checkpoint, like)
+    if preset not in PRESETS:
+        sys.exit(f"eval.py: unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    world = World(world_cfg)
+    params = EnvParams.from_floors(generate_split(preset, a.split, 0, a.floors, M=world_cfg.M))
+    ids = jnp.arange(a.floors)
+    key = jax.random.PRNGKey(a.seed)
+    methods = [("Random goals", random_goals(world_cfg.L))]
+    if policy is not None:
+        methods.append((name, learned_goals(policy, world_cfg.L)))
+    print(f"{a.floors} procedural {preset} {a.split} floors, {world_cfg.episode_frames}-frame episodes, "
+          f"L={world_cfg.L} M={world_cfg.M}")
+    print("| Method | CR (%) | CA (m²) | APL | SR (%) |\n|---|---|---|---|---|")
+    out = []
+    for label, choose in methods:
+        info, _ = jax.jit(lambda k: run_episodes(world, params, choose, k, ids))(key)
+        text, rec = row(label, info)
+        print(text)
+        out.append(rec)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""PPO, checkpoints and configs."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.pytree import pytree_dataclass
+from envs.world import Observation
+from lite_jax import checkpoint
+from lite_jax.config import load_config
+from lite_jax.optim import adamw
+from lite_jax.policies import make_policy
+from lite_jax.ppo import PPOConfig, init_train_state, make_update
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    L: int = 16
+    frames_per_goal: int = 1
+
+
+@pytree_dataclass
+class _State:
+    target: jax.Array
+
+
+class GoalBandit:
+    """A one-step task with the world's API: the explored channel shows a target cell, the
+    reward is minus the goal's distance to it (in map widths). Random goals score about -0.52."""
+    config = _Cfg()
+
+    def _obs(self, target):
+        L = self.config.L
+        maps = jnp.zeros((8, L, L), jnp.uint8).at[1, target[1], target[0]].set(1)
+        return Observation(maps=maps, orientation=jnp.int32(0))
+
+    def reset(self, key, params):
+        t = jax.random.randint(key, (2,), 2, self.config.L - 2)
+        return self._obs(t), _State(t)
+
+    def step(self, key, state, action, params):
+        r = -jnp.linalg.norm(action - (state.target + 0.5)) / self.config.L
+        obs, new = self.reset(key, params)
+        return obs, new, r, jnp.bool_(True), {"coverage_ratio": -r}
+
+
+def test_ppo_learns_a_tiny_task():
+    env = GoalBandit()
+    cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64)
+    opt = adamw(1e-3, max_grad_norm=1.0)
+    ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+    update = jax.jit(make_update(env, opt, cfg))
+    rewards = []
+    for _ in range(40):
+        ts, m = update(ts, None)
+        rewards.append(float(m["reward"]))
+    assert np.mean(rewards[:3]) < -0.35
+    assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15   # clearly learned where the target is
+    assert int(ts.frames) == 40 * 64 * 4
+
+
+def test_checkpoint_round_trips_exactly(tmp_path):
+    pol = make_policy("lite2d", jax.random.PRNGKey(3), 32)
+    path = str(tmp_path / "p.npz")
+    checkpoint.save(path, pol, {"policy": "lite2d"})
+    back, meta = checkpoint.load(path, make_policy("lite2d", jax.random.PRNGKey(4), 32))
+    assert meta == {"policy": "lite2d"}
+    for a, b in zip(jax.tree.leaves(pol), jax.tree.leaves(back)):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="does not match"):
+        checkpoint.load(path, make_policy("ans_global", jax.random.PRNGKey(0), 32))
+
+
+def test_config_errors_name_the_key(tmp_path):
+    cfg = load_config(None, ["world.L=60", "ppo.num_envs=4", "train.policy=ans_global"])
+    assert cfg["world"].L == 60 and cfg["ppo"].num_envs == 4 and cfg["train"].policy == "ans_global"
+    with pytest.raises(ValueError, match="world.bogus"):
+        load_config(None, ["world.bogus=1"])
+    with pytest.raises(ValueError, match="ppo.num_envs"):
+        load_config(None, ["ppo.num_envs=many"])
+    with pytest.raises(ValueError, match="M must be a multiple of L"):
+        load_config(None, ["world.L=100"])
+    p = tmp_path / "c.yaml"
+    p.write_text("trian:\n  policy: x\n")
+    with pytest.raises(ValueError, match="unknown section 'trian'"):
+        load_config(str(p))
