@@ -51,6 +51,8 @@ def evaluate(policy, obs):
 def make_update(world, optimiser, cfg):
     L = world.config.L
     n_batch = cfg.num_envs * cfg.num_steps
+    # XLA's CPU backend runs convolution gradients inside a while loop ~30x slower: unroll there
+    unroll = jax.default_backend() == "cpu"
     assert n_batch % cfg.minibatches == 0, "num_envs * num_steps must divide into minibatches"
 
     def rollout(ts, env_params):
@@ -113,12 +115,11 @@ def make_update(world, optimiser, cfg):
                 (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(policy, batch)
                 policy, opt_state = optimiser.update(grads, opt_state, policy)
                 return (policy, opt_state), aux
-            return jax.lax.scan(minibatch, (policy, opt_state), mbs, unroll=True)
+            return jax.lax.scan(minibatch, (policy, opt_state), mbs, unroll=unroll)
 
         key, k_epochs = jax.random.split(key)
-        # unrolled: XLA's CPU backend runs convolution gradients inside a while loop ~30x slower
         (policy, opt_state), aux = jax.lax.scan(epoch, (ts.policy, ts.opt_state),
-                                                jax.random.split(k_epochs, cfg.epochs), unroll=True)
+                                                jax.random.split(k_epochs, cfg.epochs), unroll=unroll)
         frames = ts.frames + n_batch * world.config.frames_per_goal
         done = traj["done"]
         metrics = {k: v.mean() for k, v in aux.items()}
