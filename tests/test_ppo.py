@@ -87,3 +87,36 @@ def test_config_errors_name_the_key(tmp_path):
     p.write_text("trian:\n  policy: x\n")
     with pytest.raises(ValueError, match="unknown section 'trian'"):
         load_config(str(p))
+
+
+TINY = ["world.L=48", "world.M=240", "world.episode_frames=100", "world.n_rays=32",
+        "ppo.num_envs=2", "ppo.num_steps=2", "ppo.epochs=1", "ppo.minibatches=1",
+        "train.floors=4", "train.refresh_every=2", "train.eval_floors=2", "train.checkpoint_every=1"]
+
+
+def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+    import train
+    full, part = str(tmp_path / "full"), str(tmp_path / "part")
+    train.main(["--run-dir", full] + TINY + ["train.iterations=3"])
+    train.main(["--run-dir", part] + TINY + ["train.iterations=2"])   # "killed" after 2
+    train.main(["--resume", part, "train.iterations=3"])
+    a, _ = checkpoint.load(full + "/state.npz", checkpoint_like(full))
+    b, _ = checkpoint.load(part + "/state.npz", checkpoint_like(full))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+    lines = open(part + "/metrics.jsonl").read().splitlines()
+    assert [int(__import__("json").loads(l)["iteration"]) for l in lines] == [1, 2, 3]
+
+
+def checkpoint_like(run_dir):
+    """A TrainState of the run's shapes, to load a state checkpoint into."""
+    import json
+    from envs.world import EnvParams, World
+    from lite_jax.config import load_config
+    from envs.procedural import generate_split
+    saved = json.load(open(run_dir + "/config.json"))
+    cfg = load_config(None, [f"{s}.{k}={json.dumps(v)}" for s, d in saved.items() for k, v in d.items()])
+    world = World(cfg["world"])
+    params = EnvParams.from_floors(generate_split("small", "train", 0, 2, M=cfg["world"].M))
+    pol = make_policy(cfg["train"].policy, jax.random.PRNGKey(0), cfg["world"].L)
+    return init_train_state(world, pol, adamw(1e-3), params, cfg["ppo"], jax.random.PRNGKey(0))
