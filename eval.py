@@ -1,11 +1,11 @@
 """Evaluate explorers on held-out floors and print the paper's Table I columns (CR, CA, APL, SR).
 
-  python eval.py                                    # random goals (+ a policy if --checkpoint)
+  python eval.py                                    # the baselines (+ a policy if --checkpoint)
   python eval.py --checkpoint runs/lite2d-.../policy.npz --preset small --floors 32
+  python eval.py --methods nearest_frontier,random
 
-This is the first slice of the baselines issue: the random-goal explorer and learned policies
-from checkpoints, on procedural test floors. Frontier baselines, RH-NBV, real-map folders and the
-figures come with that issue.
+Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, and learned policies from
+checkpoints, on procedural floors. RH-NBV, real-map folders and the figures are still to come.
 """
 import os
 
@@ -23,7 +23,14 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint
 from lite_jax.policies import POLICIES, goal_from_sample, make_policy
+from lite_jax.explorers import nearest_frontier, utility_frontier
 from lite_jax.rollout import random_goals, run_episodes
+
+BASELINES = {
+    "random": ("Random goals", lambda world: random_goals(world.config.L)),
+    "nearest_frontier": ("Nearest Frontier", nearest_frontier),
+    "utility_frontier": ("Utility Frontier", utility_frontier),
+}
 
 
 def learned_goals(policy, L):
@@ -49,6 +56,8 @@ def main(argv=None):
     ap.add_argument("--floors", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="also write the rows here")
+    ap.add_argument("--methods", default=",".join(BASELINES),
+                    help=f"comma-separated baselines: {', '.join(BASELINES)} (a --checkpoint adds its policy)")
     a = ap.parse_args(argv)
     world_cfg, policy, name = WorldConfig(L=120, M=240, episode_frames=500), None, None
     preset = a.preset or "small"
@@ -69,7 +78,11 @@ def main(argv=None):
     params = EnvParams.from_floors(generate_split(preset, a.split, 0, a.floors, M=world_cfg.M))
     ids = jnp.arange(a.floors)
     key = jax.random.PRNGKey(a.seed)
-    methods = [("Random goals", random_goals(world_cfg.L))]
+    names = [m for m in a.methods.split(",") if m]
+    bad = [m for m in names if m not in BASELINES]
+    if bad:
+        sys.exit(f"eval.py: unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
+    methods = [(BASELINES[m][0], BASELINES[m][1](world)) for m in names]
     if policy is not None:
         methods.append((name, learned_goals(policy, world_cfg.L)))
     print(f"{a.floors} procedural {preset} {a.split} floors, {world_cfg.episode_frames}-frame episodes, "

@@ -1,0 +1,113 @@
+"""Non-learned explorers behind the policies' interface: ``choose(key, obs) -> goals [B, 2]``.
+
+They see what the policy sees (the local L x L channels of the observation) and answer with a goal
+in the local map every 25 frames, as the paper transfers the frontier methods to LITE-2D's
+framework. Path lengths are geodesic, from the same Eikonal solver as the local planner (on its
+coarse grid), over known obstacles dilated by the agent; frontiers are envs.frontier's edges.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+
+from envs import floor as fl
+from envs import frontier, planner
+from envs.sensor import EXPLORED, OBSTACLE
+
+
+def local_belief(maps):
+    """The local belief map (EXPLORED | OBSTACLE flags) of one observation's channels."""
+    return (maps[1] * EXPLORED) | (maps[0] * OBSTACLE)
+
+
+def geodesic_from_agent(belief, world, sweeps):
+    """Coarse geodesic distance (in fine cells) from the agent, at the local map's centre."""
+    c = world.config
+    s = c.plan_stride
+    blocked = planner.coarse_blocked((belief & OBSTACLE) > 0, s, world.plan_offsets)
+    P = c.L // s
+    a = c.L // 2 // s
+    i = jnp.arange(P)
+    near = (jnp.abs(i - a) <= 1)[:, None] & (jnp.abs(i - a) <= 1)[None, :]
+    blocked = blocked & ~near
+    src = jnp.full((P, P), planner.BIG).at[a, a].set(0.0)
+    d = planner.relax(src, blocked, src, sweeps)
+    d = jnp.repeat(jnp.repeat(d, s, 0), s, 1)   # back to fine cells
+    return jnp.where(d >= planner.BIG, jnp.inf, d * s)
+
+
+def _fallback(key, L):
+    return jax.random.uniform(key, (2,), minval=0, maxval=L)
+
+
+def _cell_to_goal(idx, L):
+    r, cidx = idx // L, idx % L
+    return jnp.stack([cidx, r]).astype(jnp.float32) + 0.5     # (x, y) = (col, row)
+
+
+def nearest_frontier(world, min_dist_m=0.5, sweeps=None):
+    """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``)."""
+    L = world.config.L
+    sweeps = sweeps or world.P * 2
+    min_d = min_dist_m / world.config.cell_size
+
+    def one(key, maps):
+        b = local_belief(maps)
+        f = frontier.frontier_edges(b)
+        d = geodesic_from_agent(b, world, sweeps)
+        cost = jnp.where(f & (d >= min_d), d, jnp.inf).reshape(-1)
+        k = jnp.argmin(cost)
+        return jnp.where(jnp.isfinite(cost[k]), _cell_to_goal(k, L), _fallback(key, L))
+
+    def choose(key, obs):
+        B = obs.orientation.shape[0]
+        return jax.vmap(one)(jax.random.split(key, B), obs.maps)
+    return choose
+
+
+def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
+    """Kulich et al. (2011) style: the frontier cluster f maximising S(f) = U(f) exp(-lambda C(f)),
+    U = unknown cells within the sensor's range of the cluster's centroid (what it could reveal),
+    C = geodesic path length (m) to the cluster's nearest cell; the goal is that cell."""
+    c = world.config
+    L = c.L
+    sweeps = sweeps or world.P * 2
+    lam = 0.5 if lam is None else lam                    # per metre
+    R = (sensor_range_m or c.range_m) / c.cell_size
+    stride = 4                                           # utility counted on a 4x coarser grid
+
+    def one(key, maps):
+        b = local_belief(maps)
+        f = frontier.frontier_edges(b)
+        lab = frontier.frontier_clusters(f).reshape(-1)
+        d = geodesic_from_agent(b, world, sweeps).reshape(-1)
+        n = L * L
+        seg = jnp.where(lab >= 0, lab, n)
+        size = jax.ops.segment_sum(jnp.ones(n), seg, n + 1)[:n]
+        rr = (jnp.arange(n) // L).astype(jnp.float32)
+        cc = (jnp.arange(n) % L).astype(jnp.float32)
+        cr = jax.ops.segment_sum(rr, seg, n + 1)[:n] / jnp.maximum(size, 1)
+        ccol = jax.ops.segment_sum(cc, seg, n + 1)[:n] / jnp.maximum(size, 1)
+        nearest = jax.ops.segment_min(jnp.where(lab >= 0, d, jnp.inf), seg, n + 1)[:n]
+        # U: unknown cells within R of each cluster centroid, on a coarse grid
+        unknown = ((b & EXPLORED) == 0).reshape(L // stride, stride, L // stride, stride).sum((1, 3))
+        g = (jnp.arange(L // stride) + 0.5) * stride
+        within = lambda r0, c0: ((g[:, None] - r0) ** 2 + (g[None, :] - c0) ** 2) <= R * R
+        # only clusters' representative cells (label == own index) carry a score
+        is_rep = (lab == jnp.arange(n)) & (size > 0)
+        reps = jnp.nonzero(is_rep, size=64, fill_value=n)[0]          # up to 64 clusters
+        ok = reps < n
+        repc = jnp.minimum(reps, n - 1)
+        U = jax.vmap(lambda r0, c0: jnp.sum(jnp.where(within(r0, c0), unknown, 0)))(cr[repc], ccol[repc])
+        C = nearest[repc] * c.cell_size
+        S = jnp.where(ok & jnp.isfinite(C), U * jnp.exp(-lam * C), -1.0)
+        best = repc[jnp.argmax(S)]
+        # the goal: the best cluster's member nearest by path
+        member = jnp.where(lab == best, d, jnp.inf)
+        k = jnp.argmin(member)
+        return jnp.where(jnp.max(S) >= 0, _cell_to_goal(k, L), _fallback(key, L))
+
+    def choose(key, obs):
+        B = obs.orientation.shape[0]
+        return jax.vmap(one)(jax.random.split(key, B), obs.maps)
+    return choose

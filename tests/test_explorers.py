@@ -1,0 +1,31 @@
+"""The frontier baselines on a floor where the right answer is obvious."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import floor as fl
+from envs.world import EnvParams, World, WorldConfig
+from lite_jax.explorers import nearest_frontier, utility_frontier
+from lite_jax.rollout import random_goals, run_episodes
+
+
+def corridor_floor():
+    """A 1.2 m x 7 m corridor, started at one end: the frontier is always straight ahead."""
+    occ = np.zeros((30, 146), bool)
+    occ[:3], occ[-3:], occ[:, :3], occ[:, -3:] = True, True, True, True
+    return fl.make_floor(occ, np.zeros_like(occ), (15, 8), M=240)
+
+
+@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier])
+def test_frontier_baselines_finish_a_corridor(make):
+    world = World(WorldConfig(L=120, M=240, episode_frames=400, success_coverage=1.0))
+    params = EnvParams.from_floors(fl.stack_floors([corridor_floor()] * 2))
+    ids = jnp.arange(2)
+    info, curve = jax.jit(lambda k: run_episodes(world, params, make(world), k, ids))(jax.random.PRNGKey(0))
+    cr = np.asarray(info["coverage_ratio"])
+    # 7 m at 0.25 m per frame needs ~30 forward frames plus turns; 16 decisions are plenty
+    assert np.all(cr > 0.97), cr
+    assert np.all(np.diff(np.asarray(curve), axis=0) >= -1e-6)   # coverage never drops
+    rnd, _ = jax.jit(lambda k: run_episodes(world, params, random_goals(120), k, ids))(jax.random.PRNGKey(0))
+    assert cr.mean() >= float(np.asarray(rnd["coverage_ratio"]).mean())
