@@ -4,8 +4,8 @@
   python eval.py --checkpoint runs/lite2d-.../policy.npz --preset small --floors 32
   python eval.py --methods nearest_frontier,random
 
-Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, and learned policies from
-checkpoints, on procedural floors. RH-NBV, real-map folders and the figures are still to come.
+Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV, and learned
+policies from checkpoints, on procedural floors. Real-map folders and the figures are to come.
 """
 import os
 
@@ -23,13 +23,14 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint
 from lite_jax.policies import POLICIES, goal_from_sample, make_policy
-from lite_jax.explorers import nearest_frontier, utility_frontier
+from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
 from lite_jax.rollout import random_goals, run_episodes
 
 BASELINES = {
     "random": ("Random goals", lambda world: random_goals(world.config.L)),
     "nearest_frontier": ("Nearest Frontier", nearest_frontier),
     "utility_frontier": ("Utility Frontier", utility_frontier),
+    "rh_nbv": ("RH-NBV", rh_nbv),
 }
 
 

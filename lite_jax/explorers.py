@@ -111,3 +111,75 @@ def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
         B = obs.orientation.shape[0]
         return jax.vmap(one)(jax.random.split(key, B), obs.maps)
     return choose
+
+
+def rh_nbv(world, n_nodes=32, step_m=1.0, lam=0.5, n_rays=36):
+    """Receding-horizon next-best-view (Bircher et al. 2016 style), on the local map.
+
+    A rapidly-exploring random tree grows ``n_nodes`` nodes in known free space from the agent
+    (each step at most ``step_m``, every segment collision-free on the planner's dilated map);
+    a node's gain is the unknown cells its 360-degree view would reveal (the same raycasting as
+    the sensor, unknown space transparent), discounted by exp(-lambda * path length) and summed
+    along its branch. The best node is the global goal (the paper's transfer of RH-NBV).
+    """
+    from envs import sensor
+    c = world.config
+    L, s = c.L, c.plan_stride
+    step = step_m / c.cell_size
+    R = c.range_m / c.cell_size
+    centre = jnp.array([L / 2, L / 2], jnp.float32)
+
+    def one(key, maps):
+        b = local_belief(maps)
+        blocked = planner.coarse_blocked((b & OBSTACLE) > 0, s, world.plan_offsets)
+        known = ((b & EXPLORED) > 0).reshape(L // s, s, L // s, s).all(axis=(1, 3))
+        free = known & ~blocked
+
+        def free_segment(p, q):
+            t = jnp.linspace(0.0, 1.0, 12)[:, None]
+            pts = jnp.floor((p + t * (q - p)) / s).astype(jnp.int32)
+            ok = (pts >= 0).all(1) & (pts < L // s).all(1)
+            return jnp.all(ok & free[jnp.clip(pts[:, 0], 0, L // s - 1), jnp.clip(pts[:, 1], 0, L // s - 1)])
+
+        def grow(i, tree):
+            nodes, parent, cost, n, k = tree
+            k, ks = jax.random.split(k)
+            sample = jax.random.uniform(ks, (2,), minval=0, maxval=L)
+            d = jnp.where(jnp.arange(n_nodes) < n, jnp.linalg.norm(nodes - sample, axis=1), jnp.inf)
+            j = jnp.argmin(d)
+            q = nodes[j] + (sample - nodes[j]) * jnp.minimum(1.0, step / jnp.maximum(d[j], 1e-6))
+            ok = free_segment(nodes[j], q) & (n < n_nodes)
+            nodes = nodes.at[n].set(jnp.where(ok, q, nodes[n]))
+            parent = parent.at[n].set(jnp.where(ok, j, parent[n]))
+            cost = cost.at[n].set(jnp.where(ok, cost[j] + jnp.linalg.norm(q - nodes[j]), cost[n]))
+            return nodes, parent, cost, n + ok.astype(jnp.int32), k
+
+        nodes = jnp.zeros((n_nodes, 2)).at[0].set(centre)
+        tree = (nodes, jnp.zeros(n_nodes, jnp.int32), jnp.zeros(n_nodes), jnp.int32(1), key)
+        nodes, parent, cost, n, _ = jax.lax.fori_loop(0, 4 * n_nodes, grow, tree)
+
+        # gain of each node: unknown cells its 360-degree view reveals (unknown is transparent)
+        pseudo = jnp.where((b & OBSTACLE) > 0, fl.OCCUPIED, 0).astype(jnp.uint8)
+
+        def gain(p):
+            seen, ok, _, _, _ = sensor.raycast(pseudo, jnp.concatenate([p, jnp.zeros(1)]),
+                                               2 * math.pi * (1 - 1 / n_rays), n_rays, R)
+            r, cc = seen[..., 0], seen[..., 1]
+            unk = (b[jnp.clip(r, 0, L - 1), jnp.clip(cc, 0, L - 1)] & EXPLORED) == 0
+            return jnp.sum(ok & unk)
+        g = jax.vmap(gain)(nodes) * jnp.exp(-lam * cost * c.cell_size)
+        g = jnp.where(jnp.arange(n_nodes) < n, g, 0.0)
+
+        # branch score: a node's gain plus its ancestors' (parents come before children)
+        def acc(i, score):
+            return score.at[i].add(jnp.where(i > 0, score[parent[i]], 0.0))
+        score = jax.lax.fori_loop(1, n_nodes, acc, g)
+        score = jnp.where(jnp.arange(n_nodes) < n, score, -1.0).at[0].set(-1.0)
+        best = jnp.argmax(score)
+        goal = nodes[best]
+        return jnp.where(score[best] > 0, jnp.stack([goal[1], goal[0]]), _fallback(key, L))
+
+    def choose(key, obs):
+        B = obs.orientation.shape[0]
+        return jax.vmap(one)(jax.random.split(key, B), obs.maps)
+    return choose
