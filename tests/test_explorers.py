@@ -29,3 +29,13 @@ def test_frontier_baselines_finish_a_corridor(make):
     assert np.all(np.diff(np.asarray(curve), axis=0) >= -1e-6)   # coverage never drops
     rnd, _ = jax.jit(lambda k: run_episodes(world, params, random_goals(120), k, ids))(jax.random.PRNGKey(0))
     assert cr.mean() >= float(np.asarray(rnd["coverage_ratio"]).mean())
+
+
+def test_eval_cli_errors_are_clear(tmp_path):
+    import eval as ev
+    with pytest.raises(SystemExit, match="unknown method 'bogus'; valid: random, nearest_frontier"):
+        ev.main(["--methods", "bogus", "--floors", "1"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        ev.main(["--checkpoint", str(tmp_path / "none.npz")])
+    with pytest.raises(SystemExit, match="unknown preset 'nope'"):
+        ev.main(["--preset", "nope", "--floors", "1"])
