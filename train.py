@@ -19,7 +19,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs.procedural import generate_split
 from envs.world import EnvParams, World

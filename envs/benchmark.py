@@ -17,7 +17,6 @@ import subprocess
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs.procedural import generate_split

@@ -18,7 +18,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs import floor as fl
 from envs import frontier, planner, sensor

@@ -1,5 +1,4 @@
 """The local planner: agreement with scikit-fmm, and behaviour on goals that are hard to reach."""
-import math
 
 import jax
 import jax.numpy as jnp
