@@ -22,9 +22,9 @@ import numpy as np
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint
-from lite_jax.policies import POLICIES, goal_from_sample, make_policy
+from lite_jax.policies import POLICIES, make_policy
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
-from lite_jax.rollout import random_goals, run_episodes
+from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 BASELINES = {
     "random": ("Random goals", lambda world: random_goals(world.config.L)),
@@ -32,13 +32,6 @@ BASELINES = {
     "utility_frontier": ("Utility Frontier", utility_frontier),
     "rh_nbv": ("RH-NBV", rh_nbv),
 }
-
-
-def learned_goals(policy, L):
-    def choose(key, obs):
-        mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        return goal_from_sample(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), L)
-    return choose
 
 
 def row(name, info):
@@ -85,7 +78,7 @@ def main(argv=None):
         sys.exit(f"eval.py: unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
     methods = [(BASELINES[m][0], BASELINES[m][1](world)) for m in names]
     if policy is not None:
-        methods.append((name, learned_goals(policy, world_cfg.L)))
+        methods.append((name, policy_goals(policy, world_cfg.L)))
     print(f"{a.floors} procedural {preset} {a.split} floors, {world_cfg.episode_frames}-frame episodes, "
           f"L={world_cfg.L} M={world_cfg.M}")
     print("| Method | CR (%) | CA (m²) | APL | SR (%) |\n|---|---|---|---|---|")

@@ -25,9 +25,9 @@ from envs.world import EnvParams, World
 from lite_jax import checkpoint
 from lite_jax.config import load_config, to_dict
 from lite_jax.optim import adamw
-from lite_jax.policies import goal_from_sample, make_policy
+from lite_jax.policies import make_policy
 from lite_jax.ppo import init_train_state, make_update
-from lite_jax.rollout import random_goals, run_episodes
+from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 
 def floor_bank(tc, world, split, start, count):
@@ -114,11 +114,8 @@ def main(argv=None):
     val = floor_bank(tc, world, "val", 0, tc.eval_floors)
     ids = jnp.arange(tc.eval_floors)
 
-    def learned(k, obs):   # the stochastic policy, as trained (its mean alone is a poor explorer)
-        mean, log_std, _ = jax.vmap(ts.policy)(obs.maps, obs.orientation)
-        return goal_from_sample(mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape), wc.L)
     ev = jax.jit(lambda choose, k: run_episodes(world, val, choose, k, ids), static_argnums=0)
-    cr_policy = float(ev(learned, k_eval)[0]["coverage_ratio"].mean())
+    cr_policy = float(ev(policy_goals(ts.policy, wc.L), k_eval)[0]["coverage_ratio"].mean())
     cr_random = float(ev(random_goals(wc.L), k_eval)[0]["coverage_ratio"].mean())
     verdict = "above" if cr_policy > cr_random else "NOT above"
     summary = {"coverage_policy": cr_policy, "coverage_random": cr_random,

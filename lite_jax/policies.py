@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 
 from envs.pytree import pytree_dataclass, static_field
+from envs.world import ORIENTATION_BINS as N_ORIENTATIONS   # 5-degree heading bins
 from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock, jit_init,
                          max_pool2d, orthogonal)
 
 N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
-N_ORIENTATIONS = 72   # 5-degree heading bins
 LOG_STD_INIT = math.log(math.pi / math.sqrt(3.0))
 
 

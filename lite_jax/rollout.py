@@ -31,6 +31,17 @@ def run_episodes(world, env_params, choose_goal, key, floor_ids):
     return last, curve
 
 
+def policy_goals(policy, L):
+    """A learned policy as an explorer: goals sampled from it, as in training (the mean alone
+    is a poor explorer)."""
+    from lite_jax.policies import goal_from_sample
+
+    def choose(key, obs):
+        mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
+        return goal_from_sample(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), L)
+    return choose
+
+
 def random_goals(L):
     """The random-goal explorer: the floor of every table."""
     def choose(key, obs):
