@@ -53,6 +53,10 @@ def main(argv=None):
     ap.add_argument("--methods", default=",".join(BASELINES),
                     help=f"comma-separated baselines: {', '.join(BASELINES)} (a --checkpoint adds its policy)")
     a = ap.parse_args(argv)
+    names = [m for m in a.methods.split(",") if m]
+    bad = [m for m in names if m not in BASELINES]
+    if bad:
+        sys.exit(f"eval.py: unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
     world_cfg, policy, name = WorldConfig(L=120, M=240, episode_frames=500), None, None
     preset = a.preset or "small"
     if a.checkpoint:
@@ -72,10 +76,6 @@ def main(argv=None):
     params = EnvParams.from_floors(generate_split(preset, a.split, 0, a.floors, M=world_cfg.M))
     ids = jnp.arange(a.floors)
     key = jax.random.PRNGKey(a.seed)
-    names = [m for m in a.methods.split(",") if m]
-    bad = [m for m in names if m not in BASELINES]
-    if bad:
-        sys.exit(f"eval.py: unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
     methods = [(BASELINES[m][0], BASELINES[m][1](world)) for m in names]
     if policy is not None:
         methods.append((name, policy_goals(policy, world_cfg.L)))
