@@ -1,30 +1,42 @@
-"""Evaluate explorers on held-out floors and print the paper's Table I columns (CR, CA, APL, SR).
+"""Evaluate explorers on held-out floors: the paper's Table I (and II), figure 3 and episode videos.
 
-  python eval.py                                    # the baselines (+ a policy if --checkpoint)
-  python eval.py --checkpoint runs/lite2d-.../policy.npz --preset small --floors 32
-  python eval.py --methods nearest_frontier,random
+  python eval.py                          # the baselines on 8 small procedural test floors (CPU, minutes)
+  python eval.py --checkpoint runs/lite2d-.../policy.npz --datasets hm3d,mp3d --floors 100 --seeds 0,1,2
+  python eval.py --checkpoint a/policy.npz --checkpoint b/policy.npz --table2   # the ablations
+  python eval.py --datasets ../shared/data/dungeon/train --methods nearest_frontier,rh_nbv
 
-Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV, and learned
-policies from checkpoints, on procedural floors. Real-map folders and the figures are to come.
+Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV and learned policies
+from train.py's checkpoints (whose world configuration is used). Data sets: the test splits of the
+procedural presets (small, hm3d at M=480, mp3d at M=720) and folders of real maps (envs.maps).
+Each (method, data set) is compiled once; each seed then runs every floor at once as one batch.
+The run folder gets table.md, table.csv, results.json (rows, curves, episodes/s), figure3.png,
+video-*.gif and, for the ablations, table2.md.
 """
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
+import dataclasses
+import datetime
+import re
 import sys
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.benchmark import append_rows, commit, machine
+from envs.floor import FloorError, stack_floors
+from envs.maps import load_map_folder
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
-from lite_jax import checkpoint
-from lite_jax.policies import POLICIES, make_policy
+from lite_jax import checkpoint, report
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
-from lite_jax.rollout import policy_goals, random_goals, run_episodes
+from lite_jax.policies import POLICIES, make_policy
+from lite_jax.rollout import policy_goals, random_goals, record_episodes
 
 BASELINES = {
     "random": ("Random goals", lambda world: random_goals(world.config.L)),
@@ -32,65 +44,265 @@ BASELINES = {
     "utility_frontier": ("Utility Frontier", utility_frontier),
     "rh_nbv": ("RH-NBV", rh_nbv),
 }
+POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
+                 "lite2d_no_orientation": "LITE-2D w.o. Orientation", "ans_global": "ANS Global"}
+SMALL_WORLD = WorldConfig(L=120, M=240, episode_frames=500)   # the CPU default (configs/default.yaml)
+PAPER_WORLD = WorldConfig()                                   # L=240, M=480, 1000 frames
+TRAINING_ONLY = ("M", "d_min", "d_max", "frontier_weight", "area_scale")   # no effect on metrics
 
 
-def row(name, info):
-    cr, ca = np.asarray(info["coverage_ratio"]), np.asarray(info["coverage_area"])
-    apl, sr = np.asarray(info["apl"]), np.asarray(info["success"])
-    return (f"| {name} | {100 * cr.mean():.1f} ± {100 * cr.std():.1f} | {ca.mean():.1f} ± {ca.std():.1f} "
-            f"| {apl.mean():.3f} ± {apl.std():.3f} | {100 * sr.mean():.1f} |"), \
-        dict(method=name, CR=float(cr.mean()), CA=float(ca.mean()), APL=float(apl.mean()), SR=float(sr.mean()))
+@dataclasses.dataclass
+class Checkpoint:
+    label: str
+    policy: object
+    world: WorldConfig
+    preset: str
+
+
+@dataclasses.dataclass
+class Dataset:
+    name: str
+    world: World
+    params: EnvParams
+    source: str
+
+
+def fail(msg):
+    sys.exit(f"eval.py: {msg}")
+
+
+def load_checkpoints(paths):
+    """Policies of train.py checkpoints, labelled with the paper's names; their world configs must
+    agree on everything that changes the metrics."""
+    out = []
+    for path in paths:
+        if not os.path.exists(path):
+            fail(f"checkpoint {path} does not exist")
+        meta = checkpoint.load_meta(path)
+        name = meta.get("policy")
+        if name not in POLICIES:
+            fail(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+        cfg = WorldConfig(**meta["config"]["world"])
+        try:
+            policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), cfg.L))
+        except ValueError as e:
+            fail(e)
+        label = POLICY_LABELS.get(name, name)
+        if name == "lite2d" and cfg.frontier_weight == 0:
+            label = "LITE-2D w.o. Frontier"
+        out.append(Checkpoint(label, policy, cfg, meta["config"]["train"]["preset"]))
+        diff = [f.name for f in dataclasses.fields(cfg) if f.name not in TRAINING_ONLY
+                and getattr(cfg, f.name) != getattr(out[0].world, f.name)]
+        if diff:
+            fail(f"{path}: world config differs from {paths[0]}'s in {', '.join(diff)}; "
+                 f"evaluate them in separate runs")
+    labels = [c.label for c in out]
+    for c, path in zip(out, paths):
+        if labels.count(c.label) > 1:
+            c.label += f" ({Path(path).resolve().parent.name})"
+    return out
+
+
+def world_overrides(pairs):
+    """WorldConfig fields from ``KEY=VALUE`` strings (M comes from each data set)."""
+    default, out = dataclasses.asdict(WorldConfig()), {}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        if k not in default or k == "M":
+            fail(f"--set {kv}: unknown world key {k!r}; valid: {', '.join(f for f in default if f != 'M')}")
+        kind = type(default[k])
+        try:
+            out[k] = kind(v)
+        except ValueError:
+            fail(f"--set {kv}: expected {kind.__name__}")
+    return out
+
+
+def load_dataset(name, a, checkpoints):
+    """The floors of a data set and the world they run in (a checkpoint's L, the data set's M)."""
+    base = checkpoints[0].world if checkpoints else SMALL_WORLD if name == "small" else PAPER_WORLD
+    M = PRESETS[name].default_M if name in PRESETS else a.map_M
+    try:
+        world = World(dataclasses.replace(base, **world_overrides(a.set), M=M))
+    except ValueError as e:
+        fail(f"data set {name}: global map M={M} with local map L={base.L}: {e}")
+    if name in PRESETS:
+        floors, source = generate_split(name, a.split, 0, a.floors, M=M), f"procedural {a.split} split"
+    else:
+        try:
+            floors, files = load_map_folder(name, limit=a.floors, M=M)
+        except FloorError as e:
+            subs = sorted(p.name for p in Path(name).iterdir() if p.is_dir())
+            fail(f"{e}" + (f" (subfolders: {', '.join(subs[:5])})" if subs else ""))
+        floors = stack_floors(floors)
+        source = "maps " + ", ".join(files[:3]) + (", ..." if files[3:] else "")
+        name = "/".join(Path(name).resolve().parts[-2:])
+    return Dataset(name, world, EnvParams.from_floors(floors), source)
+
+
+class Progress:
+    """A plain-text progress bar on stderr: ``[#####-----] 12/40 method dataset seed  ep/s``."""
+
+    def __init__(self, total, width=20):
+        self.total, self.done, self.width = total, 0, width
+        self.tty = sys.stderr.isatty()
+
+    def show(self, text):
+        n = round(self.width * self.done / max(self.total, 1))
+        line = f"[{'#' * n}{'-' * (self.width - n)}] {self.done}/{self.total} {text}"
+        sys.stderr.write(f"\r{line:<100}" if self.tty else line + "\n")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def compile_episodes(world, params, choose, n_record):
+    """record_episodes of one explorer on every floor of ``params``, compiled: key -> results."""
+    ids = jnp.arange(params.num_floors)
+    return jax.jit(lambda k, p: record_episodes(world, p, choose, k, ids, n_record)) \
+        .lower(jax.random.PRNGKey(0), params).compile()
+
+
+def sweep(methods, datasets, seeds, n_video=0):
+    """Every method on every data set and seed. ``methods``: [(label, world -> choose)].
+
+    Returns the table rows, the mean curves {dataset: {method: {frames, CR, CA}}}, the speed of
+    each (method, data set) and the recorded episodes [(label, dataset, floor, cells, snaps, ends)].
+    """
+    rows, curves, speed, videos = [], {}, [], []
+    bar = Progress(len(methods) * len(datasets) * len(seeds))
+    for ds in datasets:
+        c, F = ds.world.config, ds.params.num_floors
+        n_rec = min(n_video, F)
+        for label, make in methods:
+            bar.show(f"{label} {ds.name} compiling")
+            t0 = time.perf_counter()
+            run = compile_episodes(ds.world, ds.params, make(ds.world), n_rec)
+            compile_s, seconds, per_seed = time.perf_counter() - t0, 0.0, []
+            for i, seed in enumerate(seeds):
+                t0 = time.perf_counter()
+                cur, snaps = jax.device_get(run(jax.random.PRNGKey(seed), ds.params))
+                seconds += time.perf_counter() - t0
+                per_seed.append(cur)
+                bar.done += 1
+                bar.show(f"{label} {ds.name} seed {seed}  {F * (i + 1) / seconds:.2f} ep/s")
+                if i == 0:
+                    ends = cur["frames"][-1] // c.frames_per_goal
+                    cells = np.asarray(ds.params.floors.cells)
+                    videos += [(label, ds.name, j, cells[j], {k: v[:, j] for k, v in snaps.items()},
+                                int(ends[j])) for j in range(n_rec)]
+            cur = {k: np.concatenate([s[k] for s in per_seed], axis=1) for k in per_seed[0]}
+            rows.append(report.summarize(label, ds.name, *(cur[k][-1] for k in (
+                "coverage_ratio", "coverage_area", "apl", "success"))))
+            curves.setdefault(ds.name, {})[label] = {
+                "frames": ((np.arange(c.decisions_per_episode) + 1) * c.frames_per_goal).tolist(),
+                "CR": cur["coverage_ratio"].mean(1).tolist(), "CA": cur["coverage_area"].mean(1).tolist()}
+            speed.append({"method": label, "dataset": ds.name, "batch": F, "episodes": F * len(seeds),
+                          "compile_s": compile_s, "seconds": seconds,
+                          "episodes_per_s": F * len(seeds) / seconds})
+    bar.close()
+    return rows, curves, speed, videos
+
+
+def slug(text):
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
 def main(argv=None):
+    t_start = time.perf_counter()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", help="a policy.npz written by train.py")
-    ap.add_argument("--preset", default=None, help=f"procedural floors: {', '.join(PRESETS)}")
-    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
-    ap.add_argument("--floors", type=int, default=16)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", help="also write the rows here")
+    ap.add_argument("--checkpoint", action="append", default=[],
+                    help="a policy.npz written by train.py (repeatable: one row each)")
     ap.add_argument("--methods", default=",".join(BASELINES),
-                    help=f"comma-separated baselines: {', '.join(BASELINES)} (a --checkpoint adds its policy)")
+                    help=f"comma-separated baselines: {', '.join(BASELINES)} (checkpoints add theirs)")
+    ap.add_argument("--datasets", help=f"comma-separated: {', '.join(PRESETS)} (procedural) or map "
+                    "folders (default: small, or the checkpoint's training preset)")
+    ap.add_argument("--preset", help="a single procedural data set (as --datasets)")
+    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ap.add_argument("--floors", type=int, default=8, help="floors (or maps) per data set")
+    ap.add_argument("--seeds", default="0", help="comma-separated seeds (one episode per floor each)")
+    ap.add_argument("--map-M", type=int, default=480, help="global map size M for map folders")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a WorldConfig override for every data set (repeatable), "
+                    "e.g. --set episode_frames=1000")
+    ap.add_argument("--out", help="run folder (default runs/eval-<time>)")
+    ap.add_argument("--video", type=int, default=1, help="episodes per method and data set to record")
+    ap.add_argument("--table2", action="store_true",
+                    help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
+    ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
     a = ap.parse_args(argv)
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
     if bad:
-        sys.exit(f"eval.py: unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
-    world_cfg, policy, name = WorldConfig(L=120, M=240, episode_frames=500), None, None
-    preset = a.preset or "small"
-    if a.checkpoint:
-        if not os.path.exists(a.checkpoint):
-            sys.exit(f"eval.py: checkpoint {a.checkpoint} does not exist")
-        meta = checkpoint.load_meta(a.checkpoint)
-        name = meta.get("policy")
-        if name not in POLICIES:
-            sys.exit(f"eval.py: {a.checkpoint}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
-        world_cfg = WorldConfig(**meta["config"]["world"])
-        preset = a.preset or meta["config"]["train"]["preset"]
-        like = make_policy(name, jax.random.PRNGKey(0), world_cfg.L)
-        policy, _ = checkpoint.load(a.checkpoint, like)
-    if preset not in PRESETS:
-        sys.exit(f"eval.py: unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
-    world = World(world_cfg)
-    params = EnvParams.from_floors(generate_split(preset, a.split, 0, a.floors, M=world_cfg.M))
-    ids = jnp.arange(a.floors)
-    key = jax.random.PRNGKey(a.seed)
-    methods = [(BASELINES[m][0], BASELINES[m][1](world)) for m in names]
-    if policy is not None:
-        methods.append((name, policy_goals(policy, world_cfg.L)))
-    print(f"{a.floors} procedural {preset} {a.split} floors, {world_cfg.episode_frames}-frame episodes, "
-          f"L={world_cfg.L} M={world_cfg.M}")
-    print("| Method | CR (%) | CA (m²) | APL | SR (%) |\n|---|---|---|---|---|")
-    out = []
-    for label, choose in methods:
-        info, _ = jax.jit(lambda k: run_episodes(world, params, choose, k, ids))(key)
-        text, rec = row(label, info)
-        print(text)
-        out.append(rec)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=2)
+        fail(f"unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
+    if a.preset and a.preset not in PRESETS:
+        fail(f"unknown preset {a.preset!r}; valid: {', '.join(PRESETS)}")
+    try:
+        seeds = [int(s) for s in a.seeds.split(",")]
+    except ValueError:
+        fail(f"--seeds {a.seeds!r}: expected comma-separated integers")
+    over = world_overrides(a.set)
+    checkpoints = load_checkpoints(a.checkpoint)
+    if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:
+        fail(f"--set L: the checkpoints' policies take L={checkpoints[0].world.L}")
+    n_lite = sum(c.label.startswith("LITE-2D") for c in checkpoints)
+    if a.table2 and not n_lite:
+        fail("--table2 needs LITE-2D checkpoints (--checkpoint)")
+    ds_names = (a.datasets.split(",") if a.datasets else [a.preset] if a.preset
+                else [checkpoints[0].preset] if checkpoints else ["small"])
+    for n in ds_names:
+        if n not in PRESETS and not os.path.isdir(n):
+            fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
+    methods = [BASELINES[m] for m in names] + [
+        (c.label, lambda world, c=c: policy_goals(c.policy, world.config.L)) for c in checkpoints]
+    if not methods:
+        fail("no methods to evaluate: give --methods or --checkpoint")
+    datasets = [load_dataset(n, a, checkpoints) for n in ds_names]
+    for ds in datasets:
+        c = ds.world.config
+        print(f"{ds.name}: {ds.params.num_floors} floors ({ds.source}), L={c.L} M={c.M}, "
+              f"{c.episode_frames}-frame episodes, seeds {a.seeds}")
+
+    rows, curves, speed, videos = sweep(methods, datasets, seeds, a.video)
+
+    out = a.out or os.path.join("runs", "eval-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    table = report.markdown(rows)
+    report.write_text(os.path.join(out, "table.md"), table)
+    report.write_text(os.path.join(out, "table.csv"), report.csv_text(rows))
+    report.write_png(os.path.join(out, "figure3.png"), report.figure3(curves))
+    table2 = report.markdown([r for r in rows if r["method"].startswith("LITE-2D")], std=False) \
+        if a.table2 or n_lite >= 2 else None
+    if table2:
+        report.write_text(os.path.join(out, "table2.md"), table2)
+    for label, dataset, j, cells, snaps, ends in videos:
+        fpg = next(ds.world.config.frames_per_goal for ds in datasets if ds.name == dataset)
+        frames = report.episode_video(cells, snaps, ends, f"{label} on {dataset}, floor {j}", fpg)
+        report.write_gif(os.path.join(out, f"video-{slug(label)}-{slug(dataset)}-{j}.gif"), frames)
+    wall = time.perf_counter() - t_start
+    results = {
+        "argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(), "commit": commit(),
+        "datasets": {ds.name: {"floors": ds.params.num_floors, "source": ds.source,
+                               "world": dataclasses.asdict(ds.world.config)} for ds in datasets},
+        "seeds": seeds, "rows": rows, "curves": curves, "speed": speed, "wall_s": wall}
+    report.write_json(os.path.join(out, "results.json"), results)
+    if a.rows:
+        date, sha, mach = datetime.date.today().isoformat(), commit(), machine()
+        conf = {ds.name: f"{ds.name} L={ds.world.config.L} M={ds.world.config.M} "
+                         f"frames={ds.world.config.episode_frames}" for ds in datasets}
+        rows_out = [(date, sha, mach, f"eval.py episodes ({s['method']})", conf[s["dataset"]],
+                     s["batch"], f"{s['episodes_per_s']:.2f} episodes/s") for s in speed]
+        rows_out.append((date, sha, mach, "eval.py sweep wall time",
+                         f"{','.join(ds_names)} x {len(methods)} methods x {len(seeds)} seeds",
+                         sum(s["episodes"] for s in speed), f"{wall:.0f} s"))
+        append_rows(rows_out, a.rows)
+    print(table, end="")
+    if table2:
+        print("\nTable II (ablations)\n" + table2, end="")
+    print(f"{sum(s['episodes'] for s in speed)} episodes in {wall:.0f} s "
+          f"(compile {sum(s['compile_s'] for s in speed):.0f} s); wrote {out}/")
+    return results
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
 """Evaluation episodes of any goal-choosing explorer (learned or not) on a fixed set of floors."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
@@ -7,28 +9,50 @@ def run_episodes(world, env_params, choose_goal, key, floor_ids):
     """One full episode on each floor of ``floor_ids`` (batched), goals from
     ``choose_goal(key, obs) -> [B, 2]`` local-map goals. Returns per-env final coverage ratio,
     area (m^2), path length (m) and the coverage after every decision [T, B]."""
-    B = floor_ids.shape[0]
-    T = world.config.decisions_per_episode
+    curves, _ = record_episodes(world, env_params, choose_goal, key, floor_ids)
+    return jax.tree.map(lambda x: x[-1], curves), curves["coverage_ratio"]
+
+
+def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
+    """``run_episodes`` keeping every decision: each env's metrics after every decision
+    ({name: [T, B]}, frozen once its episode has ended) and, for the first ``n_record`` envs, the
+    belief, pose, global goal and path length at the reset and after every decision
+    ({name: [T + 1, n, ...]}).
+
+    The world steps with its own episode end switched off, so that the state after the last
+    decision is kept instead of being reset; an episode ends where the world's would (success or
+    ``episode_frames``) and its metrics freeze there.
+    """
+    c = world.config
+    endless = type(world)(dataclasses.replace(
+        c, episode_frames=c.episode_frames + c.frames_per_goal, success_coverage=1.0))
+    B, T = floor_ids.shape[0], c.decisions_per_episode
     k_yaw, k_sense, key = jax.random.split(key, 3)
-    obs, state = jax.vmap(world.reset_to, (0, 0, 0, None))(
+    obs, state = jax.vmap(endless.reset_to, (0, 0, 0, None))(
         jax.random.split(k_yaw, B), jax.random.split(k_sense, B), floor_ids, env_params)
+
+    def snapshot(state):
+        return {"belief": state.belief[:n_record], "pose": state.pose[:n_record],
+                "goal": state.goal[:n_record], "path_length": state.path_length[:n_record]}
 
     def body(carry, k):
         obs, state, finished, last = carry
         k_goal, k_env = jax.random.split(k)
         goal = choose_goal(k_goal, obs)
-        obs, state, _, done, info = jax.vmap(world.step, (0, 0, 0, None))(
+        obs, state, _, _, info = jax.vmap(endless.step, (0, 0, 0, None))(
             jax.random.split(k_env, B), state, goal, env_params)
-        # keep each env's first episode: freeze its metrics once it is done
+        info = dict(info, success=info["coverage_ratio"] > c.success_coverage)
         last = jax.tree.map(lambda old, new: jnp.where(finished, old, new), last, info)
-        return (obs, state, finished | done, last), last["coverage_ratio"]
+        done = info["success"] | (info["frames"] >= c.episode_frames)
+        return (obs, state, finished | done, last), (last, snapshot(state))
 
-    info0 = jax.eval_shape(lambda: jax.vmap(world.step, (0, 0, 0, None))(
+    first = snapshot(state)
+    info0 = jax.eval_shape(lambda: jax.vmap(endless.step, (0, 0, 0, None))(
         jax.random.split(key, B), state, jnp.zeros((B, 2)), env_params)[4])
     last0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), info0)
-    (_, _, _, last), curve = jax.lax.scan(body, (obs, state, jnp.zeros(B, bool), last0),
-                                          jax.random.split(key, T))
-    return last, curve
+    _, (curves, snaps) = jax.lax.scan(body, (obs, state, jnp.zeros(B, bool), last0),
+                                      jax.random.split(key, T))
+    return curves, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, snaps)
 
 
 def policy_goals(policy, L):

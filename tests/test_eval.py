@@ -1,0 +1,223 @@
+"""eval.py and lite_jax/report.py: metrics against hand counts, tables, figure 3, videos, the CLI."""
+import csv
+import json
+import re
+from types import SimpleNamespace
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eval as ev
+from envs import floor as fl
+from envs.sensor import EXPLORED
+from envs.world import EnvParams, World, WorldConfig
+from lite_jax import report
+from lite_jax.rollout import random_goals, run_episodes
+
+TINY = WorldConfig(L=48, M=96, episode_frames=100)       # 4 decisions
+
+
+def room(h, w, start, pillar=False):
+    """A walled room (cells), optionally with a pillar right of its centre."""
+    occ = np.zeros((h, w), bool)
+    occ[:2], occ[-2:], occ[:, :2], occ[:, -2:] = True, True, True, True
+    if pillar:
+        occ[h // 2 - 3:h // 2 + 3, w // 2 + 6:w // 2 + 12] = True
+    return fl.make_floor(occ, np.zeros_like(occ), start, M=TINY.M)
+
+
+def rooms():
+    return EnvParams.from_floors(fl.stack_floors([room(36, 44, (18, 22)), room(40, 40, (10, 10), True)]))
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep():
+    """Every baseline on two small rooms (the whole room fits the local map), both recorded."""
+    world = World(TINY)
+    ds = ev.Dataset("rooms", world, rooms(), "hand-built")
+    rows, curves, speed, videos = ev.sweep(list(ev.BASELINES.values()), [ds], [0], n_video=2)
+    return SimpleNamespace(world=world, rows=rows, curves=curves, speed=speed, videos=videos)
+
+
+def hand_metrics(cells, snaps, ends, cfg):
+    """CR, CA, APL and success of a recorded episode, counted from its final belief with numpy."""
+    explorable = (cells & fl.EXPLORABLE) > 0
+    covered = int((((snaps["belief"][ends] & EXPLORED) > 0) & explorable).sum())
+    cr = covered / explorable.sum()
+    ca = covered * cfg.cell_size ** 2
+    path = snaps["path_length"][ends]
+    return cr, ca, ca / path if path > 0 else 0.0, cr > cfg.success_coverage
+
+
+def test_each_baseline_covers_a_small_room(tiny_sweep):
+    t = tiny_sweep
+    for label, _, j, cells, snaps, ends in t.videos:
+        cr = hand_metrics(cells, snaps, ends, t.world.config)[0]
+        # the room fits the sensor's range: goals in it reveal it all; random goals nearly so
+        assert cr > (0.9 if label == "Random goals" else t.world.config.success_coverage), (label, j, cr)
+    assert all(r["SR"] == 1.0 for r in t.rows if r["method"] != "Random goals"), t.rows
+
+
+def test_metrics_equal_hand_counts(tiny_sweep):
+    t, c = tiny_sweep, tiny_sweep.world.config
+    for r in t.rows:
+        eps = [v for v in t.videos if v[0] == r["method"]]
+        assert len(eps) == r["episodes"] == 2
+        m = np.array([hand_metrics(cells, s, ends, c) for _, _, _, cells, s, ends in eps], float)
+        for k, col in zip(report.METRICS, m.T):
+            np.testing.assert_allclose([r[k], r[k + "_std"]], [col.mean(), col.std()], rtol=1e-5,
+                                       atol=1e-6, err_msg=f"{r['method']} {k}")
+        for _, _, _, cells, s, ends in eps:
+            path = s["path_length"][ends]
+            # the agent moves only by whole forward steps, and at least the decision poses' chords
+            assert abs(path / c.forward_m - round(path / c.forward_m)) < 1e-3
+            chords = np.linalg.norm(np.diff(s["pose"][:ends + 1, :2], axis=0), axis=1).sum()
+            assert path >= chords * c.cell_size - 1e-4
+            # the episode ended at its first success (or the last decision)
+            crs = [hand_metrics(cells, s, t, c)[0] for t in range(1, ends + 1)]
+            assert all(x <= c.success_coverage for x in crs[:-1])
+            assert ends == c.decisions_per_episode or crs[-1] > c.success_coverage
+        cur = t.curves["rooms"][r["method"]]
+        assert cur["frames"] == [25, 50, 75, 100]
+        assert np.all(np.diff(cur["CR"]) >= -1e-7)
+        np.testing.assert_allclose([cur["CR"][-1], cur["CA"][-1]], [r["CR"], r["CA"]], rtol=1e-5)
+    assert all(s["episodes_per_s"] > 0 and s["compile_s"] > 0 for s in t.speed)
+
+
+def test_recorded_episodes_end_where_the_worlds_do():
+    """record_episodes (behind run_episodes) keeps each env's first episode as the world's own
+    auto-resetting step runs it; here success (CR > 0.6) ends episodes mid-way."""
+    world, params = World(WorldConfig(L=48, M=96, episode_frames=100, success_coverage=0.6)), rooms()
+    ids, B, key = jnp.arange(2), 2, jax.random.PRNGKey(3)
+    choose = random_goals(world.config.L)
+    last, curve = jax.jit(lambda k: run_episodes(world, params, choose, k, ids))(key)
+    k_yaw, k_sense, k = jax.random.split(key, 3)
+    obs, state = jax.vmap(world.reset_to, (0, 0, 0, None))(
+        jax.random.split(k_yaw, B), jax.random.split(k_sense, B), ids, params)
+    step = jax.jit(jax.vmap(world.step, (0, 0, 0, None)))
+    want, done_at = {}, np.full(B, -1)
+    for t, kt in enumerate(jax.random.split(k, world.config.decisions_per_episode)):
+        k_goal, k_env = jax.random.split(kt)
+        obs, state, _, done, info = step(jax.random.split(k_env, B), state, choose(k_goal, obs), params)
+        for b in np.nonzero(np.asarray(done) & (done_at < 0))[0]:
+            done_at[b] = t
+            want[b] = {n: float(info[n][b]) for n in ("coverage_ratio", "coverage_area", "apl", "success")}
+    assert np.all(done_at >= 0) and np.any(done_at < world.config.decisions_per_episode - 1)
+    for b in range(B):
+        for n, v in want[b].items():
+            assert float(last[n][b]) == pytest.approx(v, rel=1e-6), (b, n)
+        assert np.all(np.asarray(curve)[done_at[b]:, b] == np.asarray(curve)[done_at[b], b])
+
+
+def hand_rows():
+    return [report.summarize("A", "d1", [0.5, 1.0], [10, 20], [1, 3], [False, True]),
+            report.summarize("B", "d1", [0.9, 0.9], [15, 15], [0.5, 0.5], [False, False]),
+            report.summarize("A", "d2", [0.2, 0.3], [1, 2], [1, 1], [False, False]),
+            report.summarize("B", "d2", [0.3, 0.3], [2, 1], [2, 2], [False, False])]
+
+
+def test_summary_and_best_in_bold():
+    rows = hand_rows()
+    a = rows[0]
+    assert (a["CR"], a["CR_std"], a["CA"], a["CA_std"]) == (0.75, 0.25, 15.0, 5.0)
+    assert (a["APL"], a["APL_std"], a["SR"], a["SR_std"], a["episodes"]) == (2.0, 1.0, 0.5, 0.5, 2)
+    lines = report.markdown(rows).splitlines()
+    assert lines[0].startswith("| Method | d1 CR↑ | d1 CA (m²)↑ | d1 APL (m)↑ | d1 SR↑ | d2 CR↑")
+    table = {ln.split(" | ")[0][2:]: ln.strip("| ").split(" | ")[1:] for ln in lines[2:]}
+    # d1: CA ties at 15 (both bold); d2: CA ties at 1.5, SR at 0
+    assert table["A"][:4] == ["0.750(±0.250)", "**15.0**(±5.0)", "**2.000**(±1.000)", "**0.500**"]
+    assert table["B"][:4] == ["**0.900**(±0.000)", "**15.0**(±0.0)", "0.500(±0.000)", "0.000"]
+    assert table["B"][4:] == ["**0.300**(±0.000)", "**1.5**(±0.5)", "**2.000**(±0.000)", "**0.000**"]
+    assert table["A"][4:] == ["0.250(±0.050)", "**1.5**(±0.5)", "1.000(±0.000)", "**0.000**"]
+    # every column: the bold entries are exactly the largest printed values
+    for col in range(8):
+        vals = {m: float(re.match(r"\**([0-9.]+)", v[col]).group(1)) for m, v in table.items()}
+        bold = {m for m, v in table.items() if v[col].startswith("**")}
+        assert bold == {m for m in vals if vals[m] == max(vals.values())}
+    assert "±" not in report.markdown(rows, std=False)
+
+
+def test_csv_and_json_parse_back(tmp_path):
+    rows = hand_rows()
+    report.write_text(tmp_path / "t.csv", report.csv_text(rows))
+    report.write_json(tmp_path / "t.json", {"rows": rows})
+    with open(tmp_path / "t.csv") as f:
+        back = list(csv.DictReader(f))
+    assert [(b["method"], b["dataset"]) for b in back] == [(r["method"], r["dataset"]) for r in rows]
+    for b, r in zip(back, rows):
+        assert {k: float(b[k]) for k in report.CSV_FIELDS[2:]} == {k: r[k] for k in report.CSV_FIELDS[2:]}
+    assert json.loads((tmp_path / "t.json").read_text())["rows"] == rows
+
+
+def test_figure3_and_video_are_readable(tiny_sweep, tmp_path):
+    report.write_png(tmp_path / "f.png", report.figure3(tiny_sweep.curves))
+    img = cv2.imread(str(tmp_path / "f.png"))
+    assert img.shape == (340 + 24 * 2 + 12, 2 * 520, 3)
+    panels = img[:340]
+    for colour in report.COLOURS[:4]:               # every method's curve is drawn in both panels
+        hit = np.all(panels == colour, axis=-1)
+        assert hit[:, :520].sum() > 20 and hit[:, 520:].sum() > 20, colour
+    label, _, j, cells, snaps, ends = tiny_sweep.videos[1]
+    frames = report.episode_video(cells, snaps, ends, f"{label} on rooms, floor {j}", 25)
+    report.write_gif(tmp_path / "v.gif", frames)
+    ok, anim = cv2.imreadanimation(str(tmp_path / "v.gif"))
+    assert ok and len(anim.frames) == ends + 1 == len(frames)
+    assert {f.shape for f in anim.frames} == {frames[0].shape}
+    assert cv2.VideoCapture(str(tmp_path / "v.gif")).get(cv2.CAP_PROP_FRAME_COUNT) == ends + 1
+
+
+def write_ros_map(folder, name, h, w):
+    """A ROS map_server map: a walled h x w room (0.05 m pixels)."""
+    img = np.full((h, w), 254, np.uint8)
+    img[:2], img[-2:], img[:, :2], img[:, -2:] = 0, 0, 0, 0
+    assert cv2.imwrite(str(folder / f"{name}.pgm"), img)
+    (folder / f"{name}.yaml").write_text(
+        f"image: {name}.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n"
+        "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+
+
+def test_cli_writes_every_output(tmp_path):
+    maps, out, bench = tmp_path / "maps", tmp_path / "run", tmp_path / "BENCH.md"
+    maps.mkdir()
+    write_ros_map(maps, "a", 36, 44)
+    write_ros_map(maps, "b", 40, 30)
+    res = ev.main(["--datasets", str(maps), "--methods", "random,nearest_frontier", "--floors", "2",
+                   "--map-M", "96", "--set", "L=48", "--set", "episode_frames=50", "--seeds", "0,1",
+                   "--out", str(out), "--rows", str(bench)])
+    name = "/".join(maps.parts[-2:])
+    assert [(r["method"], r["dataset"], r["episodes"]) for r in res["rows"]] == \
+        [("Random goals", name, 4), ("Nearest Frontier", name, 4)]
+    assert res["datasets"][name]["world"]["L"] == 48 and res["datasets"][name]["floors"] == 2
+    files = {p.name for p in out.iterdir()}
+    slug = ev.slug(name)
+    assert files == {"table.md", "table.csv", "results.json", "figure3.png",
+                     f"video-random-goals-{slug}-0.gif", f"video-nearest-frontier-{slug}-0.gif"}
+    assert json.loads((out / "results.json").read_text())["rows"] == res["rows"]
+    with open(out / "table.csv") as f:
+        assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
+    md = (out / "table.md").read_text()
+    assert "| Random goals |" in md and "| Nearest Frontier |" in md and md.count("**") >= 8
+    assert cv2.imread(str(out / "figure3.png")).shape[:2] == (340 + 36, 1040)
+    ok, anim = cv2.imreadanimation(str(out / f"video-random-goals-{slug}-0.gif"))
+    assert ok and 2 <= len(anim.frames) <= 3            # the reset and 1-2 decisions
+    text = bench.read_text()
+    assert text.count("episodes/s |") == 2 and "eval.py sweep wall time" in text
+    assert [s["episodes"] for s in res["speed"]] == [4, 4]
+
+
+def test_cli_errors_are_clear(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match=re.escape(f"{tmp_path / 'empty'}: no map files in the folder")):
+        ev.main(["--datasets", str(tmp_path / "empty")])
+    (tmp_path / "top" / "train").mkdir(parents=True)
+    with pytest.raises(SystemExit, match=r"no map files in the folder.*\(subfolders: train\)"):
+        ev.main(["--datasets", str(tmp_path / "top")])
+    with pytest.raises(SystemExit, match="unknown data set 'nope'; valid: hm3d, mp3d, small or a folder"):
+        ev.main(["--datasets", "small,nope"])
+    with pytest.raises(SystemExit, match="unknown world key 'bogus'"):
+        ev.main(["--set", "bogus=1", "--floors", "1"])
+    with pytest.raises(SystemExit, match="--table2 needs LITE-2D checkpoints"):
+        ev.main(["--table2"])
