@@ -19,6 +19,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.procedural import generate_split
 from envs.world import EnvParams, World
@@ -26,12 +27,81 @@ from lite_jax import checkpoint
 from lite_jax.config import load_config, to_dict
 from lite_jax.optim import adamw
 from lite_jax.policies import make_policy
-from lite_jax.ppo import init_train_state, make_update
+from lite_jax.ppo import init_train_state, make_update, shard_train_state
 from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 
 def floor_bank(tc, world, split, start, count):
     return EnvParams.from_floors(generate_split(tc.preset, split, start, count, M=world.config.M))
+
+
+def init_distributed():
+    """Join a multi-host run when its usual environment variables are set (JAX's coordinator
+    variables, SLURM or Open MPI); a single process otherwise."""
+    if any(v in os.environ for v in ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")):
+        jax.distributed.initialize()
+
+
+def make_mesh(n):
+    """A 1-D "data" mesh over the first n devices (all of them, over every host, for n = 0)."""
+    devices = jax.devices()
+    if n > len(devices):
+        raise ValueError(f"config key train.devices: {n} devices asked for, {len(devices)} present")
+    return jax.sharding.Mesh(np.array(devices[:n or len(devices)]), ("data",))
+
+
+def host_copy(tree):
+    """Numpy copy of a (possibly sharded over several hosts) pytree, on every process."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+class MetricsLog:
+    """metrics.jsonl of a run (lines after a resumed checkpoint dropped), and TensorBoard scalars
+    under tb/ when the tensorboard package is installed."""
+
+    def __init__(self, run_dir, done_its):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        if os.path.exists(self.path):
+            with open(self.path) as f:
+                keep = [line for line in f if json.loads(line)["iteration"] <= done_its]
+            checkpoint.atomic_write(self.path, lambda f: f.write("".join(keep).encode()))
+        self.file = open(self.path, "a")
+        self.tb = None
+        try:
+            from tensorboard.compat.proto import event_pb2, summary_pb2
+            from tensorboard.summary.writer.event_file_writer import EventFileWriter
+            self.tb = EventFileWriter(os.path.join(run_dir, "tb"))
+            self._pb = event_pb2, summary_pb2
+        except ImportError:
+            pass
+
+    def write(self, m):
+        self.file.write(json.dumps(m) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            event_pb2, summary_pb2 = self._pb
+            values = [summary_pb2.Summary.Value(tag=k, simple_value=v) for k, v in m.items()]
+            self.tb.add_event(event_pb2.Event(step=int(m["frames"]), wall_time=time.time(),
+                                              summary=summary_pb2.Summary(value=values)))
+            self.tb.flush()
+
+    def close(self):
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def progress(it, total, m):
+    """One line per iteration; redrawn in place on a terminal."""
+    done = int(24 * it / total)
+    line = (f"[{'#' * done}{'.' * (24 - done)}] {it}/{total}  frames {m['frames']:,}  "
+            f"{m['fps']:,.0f} f/s  ep CR {m['episode_coverage']:.3f}  reward {m['reward']:.3f}  "
+            f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.2f}")
+    tty = sys.stdout.isatty()
+    print(("\r" + line + "\x1b[K") if tty else line, end="\n" if not tty or it == total else "", flush=True)
 
 
 def main(argv=None):
@@ -54,10 +124,16 @@ def main(argv=None):
     except (ValueError, OSError) as e:
         sys.exit(f"train.py: {e}")
     wc, pc, tc = cfg["world"], cfg["ppo"], cfg["train"]
+    init_distributed()
+    writer = jax.process_index() == 0   # only process 0 writes checkpoints and logs
+    try:
+        mesh = make_mesh(tc.devices) if tc.devices != 1 else None
+    except ValueError as e:
+        sys.exit(f"train.py: {e}")
     run_dir = a.resume or a.run_dir or os.path.join("runs", f"{tc.policy}-{time.strftime('%Y%m%d-%H%M%S')}")
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(to_dict(cfg), f, indent=2)
+    if writer:
+        text = json.dumps(to_dict(cfg), indent=2).encode()
+        checkpoint.atomic_write(os.path.join(run_dir, "config.json"), lambda f: f.write(text))
 
     world = World(wc)
     key = jax.random.PRNGKey(tc.seed)
@@ -78,18 +154,18 @@ def main(argv=None):
         done_its = int(meta["iteration"])
         params = floor_bank(tc, world, "train", bank_start(done_its + 1), tc.floors)
         print(f"resuming {run_dir} after iteration {done_its}")
-    update = jax.jit(make_update(world, opt, pc))
+    try:
+        update = jax.jit(make_update(world, opt, pc, mesh))
+    except ValueError as e:
+        sys.exit(f"train.py: {e}")
+    if mesh is not None:
+        ts = shard_train_state(ts, mesh)
     n_params = sum(x.size for x in jax.tree.leaves(policy))
     print(f"{tc.policy}: {n_params:,} parameters; {pc.num_envs} envs x {pc.num_steps} decisions x "
-          f"{wc.frames_per_goal} frames per iteration; run dir {run_dir}")
+          f"{wc.frames_per_goal} frames per iteration on {1 if mesh is None else mesh.devices.size} "
+          f"device(s); run dir {run_dir}")
 
-    log_path = os.path.join(run_dir, "metrics.jsonl")
-    if a.resume and os.path.exists(log_path):   # drop lines written after the checkpoint
-        with open(log_path) as f:
-            keep = [l for l in f if json.loads(l)["iteration"] <= done_its]
-        with open(log_path, "w") as f:
-            f.writelines(keep)
-    log = open(log_path, "a")
+    log = MetricsLog(run_dir, done_its) if writer else None
     t_start = time.perf_counter()
     for it in range(done_its + 1, tc.iterations + 1):
         if bank_start(it) != bank_start(it - 1):
@@ -100,28 +176,32 @@ def main(argv=None):
         dt = time.perf_counter() - t0
         m.update(iteration=it, frames=int(ts.frames), seconds=time.perf_counter() - t_start,
                  fps=pc.num_envs * pc.num_steps * wc.frames_per_goal / dt)
-        log.write(json.dumps(m) + "\n")
-        log.flush()
-        print(f"[{it:4d}/{tc.iterations}] frames {m['frames']:>9,}  {m['fps']:>7,.0f} f/s  "
-              f"reward {m['reward']:.3f}  ep CR {m['episode_coverage']:.3f}  "
-              f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}", flush=True)
+        if writer:
+            log.write(m)
+            progress(it, tc.iterations, m)
         if it % tc.checkpoint_every == 0 or it == tc.iterations:
-            meta = {"policy": tc.policy, "iteration": it, "frames": int(ts.frames), "config": to_dict(cfg)}
-            checkpoint.save(os.path.join(run_dir, "policy.npz"), ts.policy, meta)
-            checkpoint.save(state_path, ts, meta)
+            host_ts = host_copy(ts)   # a collective on several hosts: every process takes part
+            if writer:
+                meta = {"policy": tc.policy, "iteration": it, "frames": int(ts.frames), "config": to_dict(cfg)}
+                checkpoint.save(os.path.join(run_dir, "policy.npz"), host_ts.policy, meta)
+                checkpoint.save(state_path, host_ts, meta)
+    if not writer:
+        return
+    log.close()
+    policy = ts.policy if mesh is None else jax.tree.map(jnp.asarray, host_copy(ts.policy))
 
     # held-out comparison with the random-goal explorer on the same floors and seeds
     val = floor_bank(tc, world, "val", 0, tc.eval_floors)
     ids = jnp.arange(tc.eval_floors)
 
     ev = jax.jit(lambda choose, k: run_episodes(world, val, choose, k, ids), static_argnums=0)
-    cr_policy = float(ev(policy_goals(ts.policy, wc.L), k_eval)[0]["coverage_ratio"].mean())
+    cr_policy = float(ev(policy_goals(policy, wc.L), k_eval)[0]["coverage_ratio"].mean())
     cr_random = float(ev(random_goals(wc.L), k_eval)[0]["coverage_ratio"].mean())
     verdict = "above" if cr_policy > cr_random else "NOT above"
     summary = {"coverage_policy": cr_policy, "coverage_random": cr_random,
                "frames": int(ts.frames), "seconds": time.perf_counter() - t_start}
-    with open(os.path.join(run_dir, "final.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    text = json.dumps(summary, indent=2).encode()
+    checkpoint.atomic_write(os.path.join(run_dir, "final.json"), lambda f: f.write(text))
     print(f"held-out val floors ({tc.eval_floors}): {tc.policy} CR {cr_policy:.3f} vs random goals "
           f"CR {cr_random:.3f}: the policy is {verdict} the random-goal explorer")
 

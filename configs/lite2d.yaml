@@ -11,11 +11,11 @@ ppo:
   num_envs: 256
   num_steps: 20
   epochs: 4
-  minibatches: 8
+  minibatches: 4           # must divide num_steps: every minibatch holds 5 steps of every env
 train:
   policy: lite2d
   preset: hm3d
   floors: 1024
   refresh_every: 5
-  iterations: 1465        # 256 envs x 20 decisions x 25 frames = 128,000 frames/iteration -> 15 M+ frames
+  iterations: 118         # 256 envs x 20 decisions x 25 frames = 128,000 frames/iteration -> 15.1 M frames
   lr: 0.00025

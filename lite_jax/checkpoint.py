@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _atomic_write(path, write):
+def atomic_write(path, write):
+    """Write ``path`` by ``write(binary_file)`` into a temporary file, fsync, then rename."""
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-")
@@ -18,6 +19,9 @@ def _atomic_write(path, write):
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)   # mkstemp's 0600 -> the usual permissions
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -32,9 +36,9 @@ def _flat(tree):
 def save(path, tree, meta=None):
     """Write ``path`` (.npz) and ``path``.json."""
     arrays = _flat(tree)
-    _atomic_write(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, **arrays))
     text = json.dumps(meta or {}, indent=2, sort_keys=True).encode()
-    _atomic_write(path + ".json", lambda f: f.write(text))
+    atomic_write(path + ".json", lambda f: f.write(text))
 
 
 def load_meta(path):

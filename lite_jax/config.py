@@ -19,6 +19,7 @@ class TrainConfig:
     seed: int = 0
     eval_floors: int = 16          # held-out 'val' floors for the final comparison
     checkpoint_every: int = 20
+    devices: int = 1               # devices the env axis is sharded over (0: all, of every host)
 
 
 SECTIONS = {"world": WorldConfig, "ppo": PPOConfig, "train": TrainConfig}

@@ -76,16 +76,18 @@ class Lite2D:
     norm: LayerNorm | None  # final LayerNorm before mean pooling
     flat: Linear | None    # w.o. Attention: P^2 C -> d
     orient: Embedding | None  # orientation embedding [72, d_o]
-    actor: tuple           # goal branch -> mean [2]
+    reduce: Linear | None  # head="flatten": per-token projection d -> d_r before flattening
+    actor: tuple           # goal branch -> mean [2] (head="spatial": a logit per token)
     critic: tuple          # value branch -> V(s)
     log_std: jax.Array     # [2]
     attention: bool = static_field(default=True)
     orientation: bool = static_field(default=True)
+    head: str = static_field(default="pool")
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
-             d_orient=8, hidden=256, attention=True, orientation=True):
+             d_orient=8, hidden=256, attention=True, orientation=True, head="pool", d_reduce=8):
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
@@ -103,9 +105,19 @@ class Lite2D:
         else:
             flat = Linear.init(next(keys), P * P * C, d, orthogonal(math.sqrt(2)))
         orient = Embedding.init(next(keys), N_ORIENTATIONS, d_orient) if orientation else None
-        actor, critic = _heads(next(keys), d + (d_orient if orientation else 0), hidden)
-        return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
-                      jnp.full((2,), LOG_STD_INIT, jnp.float32), attention, orientation)
+        d_o = d_orient if orientation else 0
+        reduce = None
+        d_h = d
+        if head == "flatten" and attention:
+            reduce = Linear.init(next(keys), d, d_reduce)
+            d_h = P * P * d_reduce
+        actor, critic = _heads(next(keys), d_h + d_o, hidden)
+        if head == "spatial" and attention:
+            k1, k2 = jax.random.split(next(keys))
+            actor = (Linear.init(k1, d + d_o, hidden, orthogonal(math.sqrt(2))),
+                     Linear.init(k2, hidden, 1, orthogonal(0.01)))
+        return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, reduce, actor, critic,
+                      jnp.full((2,), LOG_STD_INIT, jnp.float32), attention, orientation, head)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -118,19 +130,35 @@ class Lite2D:
         """CNN features [P, P, C] of the stacked map [8, L, L]."""
         return Lite2D._features_of(self.cnn, maps)
 
-    def encode(self, maps):
+    def tokens(self, maps):
         f = self.features(maps)
-        if not self.attention:
-            return jax.nn.relu(self.flat(f.reshape(-1)))
         tokens = self.patch(f.reshape(-1, f.shape[-1])) + self.pos_embed   # [P^2, d]
         for block in self.blocks:
             tokens = block(tokens)
-        return self.norm(tokens).mean(0)                                     # mean pool -> [d]
+        return self.norm(tokens)
+
+    def encode(self, maps):
+        if not self.attention:
+            return jax.nn.relu(self.flat(self.features(maps).reshape(-1)))
+        t = self.tokens(maps)
+        if self.head == "flatten":
+            return jax.nn.relu(self.reduce(t)).reshape(-1)
+        return t.mean(0)                                                     # mean pool -> [d]
 
     def __call__(self, maps, orientation):
-        h = self.encode(maps)
-        if self.orientation:
-            h = jnp.concatenate([h, self.orient(orientation)])
+        o = [self.orient(orientation)] if self.orientation else []
+        if self.attention and self.head == "spatial":
+            t = self.tokens(maps)
+            n = t.shape[0]
+            P = math.isqrt(n)
+            logits = _mlp(self.actor, jnp.concatenate([t] + [jnp.broadcast_to(x, (n, x.shape[-1])) for x in o], -1))[:, 0]
+            p = jax.nn.softmax(logits)
+            centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P             # patch centres / L
+            xy = jnp.stack([(p.reshape(P, P).sum(0) * centre).sum(), (p.reshape(P, P).sum(1) * centre).sum()])
+            mean = jnp.log(xy) - jnp.log1p(-xy)                                 # logit: sigmoid(mean) * L = soft-argmax
+            h = jnp.concatenate([t.mean(0)] + o)
+            return mean, self.log_std, _mlp(self.critic, h)[0]
+        h = jnp.concatenate([self.encode(maps)] + o)
         return _mlp(self.actor, h), self.log_std, _mlp(self.critic, h)[0]
 
 
@@ -183,6 +211,8 @@ class AnsGlobal:
 # --- factory ------------------------------------------------------------------------------------
 POLICIES = {
     "lite2d": lambda key, L, **kw: Lite2D.init(key, L, **kw),
+    "lite2d_flatten": lambda key, L, **kw: Lite2D.init(key, L, head="flatten", **kw),
+    "lite2d_spatial": lambda key, L, **kw: Lite2D.init(key, L, head="spatial", **kw),
     "lite2d_no_attention": lambda key, L, **kw: Lite2D.init(key, L, attention=False, **kw),
     "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),

@@ -4,7 +4,7 @@
 metrics)``: a rollout of ``num_steps`` global steps of ``num_envs`` floors (``lax.scan``), GAE
 (``lax.scan`` in reverse), then ``epochs`` x ``minibatches`` clipped-surrogate updates
 (``lax.scan``), compiled once. Nothing returns to the host inside an iteration. The env axis is
-the leading axis of every rollout array, so it can be sharded over devices later.
+sharded over several devices when ``make_update`` gets a mesh.
 """
 import dataclasses
 
@@ -48,28 +48,51 @@ def evaluate(policy, obs):
     return jax.vmap(policy)(obs.maps, obs.orientation)
 
 
-def make_update(world, optimiser, cfg):
+def make_update(world, optimiser, cfg, mesh=None):
+    """The compiled-once PPO iteration. With a ``mesh`` (a 1-D ``jax.sharding.Mesh`` whose axis is
+    named ``"data"``) the env axis is split over its devices by ``jax.shard_map``: each device runs
+    its envs' rollout and minibatch gradients, ``lax.pmean`` averages the gradients, parameters stay
+    replicated. Random streams (per env, ``fold_in`` of the global env index) and minibatches (every
+    env's steps, shuffled per env) do not depend on the device count, so one device and n devices
+    compute the same update up to float summation order."""
     L = world.config.L
-    n_batch = cfg.num_envs * cfg.num_steps
+    T, mb = cfg.num_steps, cfg.minibatches
+    if T % mb:
+        raise ValueError(f"PPOConfig.minibatches: num_steps ({T}) must be a multiple of minibatches ({mb})")
+    axis = "data" if mesh is not None else None
+    n_dev = 1 if mesh is None else mesh.devices.size
+    if cfg.num_envs % n_dev:
+        raise ValueError(f"PPOConfig.num_envs: {cfg.num_envs} envs do not split over {n_dev} devices")
+    n_local = cfg.num_envs // n_dev
     # XLA's CPU backend runs convolution gradients inside a while loop ~30x slower: unroll there
     unroll = jax.default_backend() == "cpu"
-    assert n_batch % cfg.minibatches == 0, "num_envs * num_steps must divide into minibatches"
+
+    def pmean(x):
+        return x if axis is None else jax.lax.pmean(x, axis)
+
+    def psum(x):
+        return x if axis is None else jax.lax.psum(x, axis)
+
+    def env_keys(key):   # one key per local env, by its global index
+        first = 0 if axis is None else jax.lax.axis_index(axis) * n_local
+        return jax.vmap(jax.random.fold_in, (None, 0))(key, first + jnp.arange(n_local))
 
     def rollout(ts, env_params):
         def step(carry, _):
             env_state, obs, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
             mean, log_std, value = evaluate(ts.policy, obs)
-            u = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+            noise = jax.vmap(lambda k: jax.random.normal(k, (2,)))(env_keys(k_act))
+            u = mean + jnp.exp(log_std) * noise
             logp = normal_log_prob(u, mean, log_std)
             goal = goal_from_sample(u, L)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
-                jax.random.split(k_env, cfg.num_envs), env_state, goal, env_params)
+                env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done,
-                      coverage=info["coverage_ratio"])
+                      coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
+            tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
             return (env_state, obs2, key), tr
-        (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None,
-                                                   cfg.num_steps)
+        (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None, T)
         return env_state, obs, key, traj
 
     def gae(traj, last_value):
@@ -88,7 +111,8 @@ def make_update(world, optimiser, cfg):
         logp = normal_log_prob(batch["u"], mean, log_std)
         ratio = jnp.exp(logp - batch["logp"])
         adv = batch["adv"]
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        mu = pmean(adv.mean())   # normalised over the whole minibatch, on every device
+        adv = (adv - mu) / (jnp.sqrt(jnp.maximum(pmean((adv ** 2).mean()) - mu ** 2, 0.0)) + 1e-8)
         pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
         v_clip = batch["value"] + jnp.clip(value - batch["value"], -cfg.clip_eps, cfg.clip_eps)
         vf = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (v_clip - batch["ret"]) ** 2).mean()
@@ -102,34 +126,51 @@ def make_update(world, optimiser, cfg):
         _, _, last_value = evaluate(ts.policy, obs)
         adv, ret = gae(traj, last_value)
         data = dict(obs=traj["obs"], u=traj["u"], logp=traj["logp"], value=traj["value"],
-                    adv=adv, ret=ret)
-        data = jax.tree.map(lambda x: x.reshape((n_batch,) + x.shape[2:]), data)
+                    adv=adv, ret=ret)   # leaves [T, n_local, ...]
 
         def epoch(carry, k):
             policy, opt_state = carry
-            perm = jax.random.permutation(k, n_batch)
-            mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.minibatches, -1) + x.shape[1:]), data)
+            # minibatch i holds T / mb steps of every env, drawn per env without replacement
+            order = jax.vmap(lambda k: jax.random.permutation(k, T))(env_keys(k))   # [n_local, T]
+            order = order.T.reshape(mb, T // mb, n_local)
+            env = jnp.arange(n_local)
+            mbs = jax.tree.map(lambda x: x[order, env].reshape((mb, -1) + x.shape[2:]), data)
 
             def minibatch(carry, batch):
                 policy, opt_state = carry
                 (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(policy, batch)
-                policy, opt_state = optimiser.update(grads, opt_state, policy)
+                policy, opt_state = optimiser.update(pmean(grads), opt_state, policy)
                 return (policy, opt_state), aux
             return jax.lax.scan(minibatch, (policy, opt_state), mbs, unroll=unroll)
 
         key, k_epochs = jax.random.split(key)
         (policy, opt_state), aux = jax.lax.scan(epoch, (ts.policy, ts.opt_state),
                                                 jax.random.split(k_epochs, cfg.epochs), unroll=unroll)
-        frames = ts.frames + n_batch * world.config.frames_per_goal
+        frames = ts.frames + cfg.num_envs * T * world.config.frames_per_goal
         done = traj["done"]
-        metrics = {k: v.mean() for k, v in aux.items()}
+        n_done = psum(done.sum())
+        metrics = {k: pmean(v.mean()) for k, v in aux.items()}
+        metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist") if k in traj})
         metrics.update(
-            reward=traj["reward"].mean(),
-            episodes=done.sum(),
+            episodes=n_done,
             # coverage of episodes that ended in this rollout (NaN if none did)
-            episode_coverage=jnp.where(done.any(), (traj["coverage"] * done).sum()
-                                       / jnp.maximum(done.sum(), 1), jnp.nan),
+            episode_coverage=jnp.where(n_done > 0, psum((traj["coverage"] * done).sum())
+                                       / jnp.maximum(n_done, 1), jnp.nan),
+            goal_std=jnp.exp(policy.log_std).mean(),   # pre-squash std of the goal
         )
         return TrainState(policy, opt_state, env_state, obs, key, frames), metrics
 
-    return update
+    if mesh is None:
+        return update
+    from jax.sharding import PartitionSpec as P
+    envs, rep = P("data"), P()
+    spec = TrainState(policy=rep, opt_state=rep, env_state=envs, obs=envs, key=rep, frames=rep)
+    return jax.shard_map(update, mesh=mesh, in_specs=(spec, rep), out_specs=(spec, rep), check_vma=False)
+
+
+def shard_train_state(ts, mesh):
+    """Place a TrainState on ``mesh``: env axis split over "data", everything else replicated."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    rep, envs = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    return TrainState(*(jax.device_put(getattr(ts, f), envs if f in ("env_state", "obs") else rep)
+                        for f in ("policy", "opt_state", "env_state", "obs", "key", "frames")))

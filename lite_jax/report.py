@@ -15,7 +15,7 @@ import numpy as np
 from envs import floor as fl
 from envs.render import render_state
 from envs.sensor import EXPLORED
-from lite_jax.checkpoint import _atomic_write
+from lite_jax.checkpoint import atomic_write
 
 METRICS = ("CR", "CA", "APL", "SR")
 HEADERS = {"CR": "CR↑", "CA": "CA (m²)↑", "APL": "APL (m)↑", "SR": "SR↑"}
@@ -77,7 +77,7 @@ def csv_text(rows):
 
 
 def write_text(path, text):
-    _atomic_write(path, lambda f: f.write(text.encode()))
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def write_json(path, obj):
@@ -158,7 +158,7 @@ def write_png(path, img):
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise OSError(f"{path}: could not encode the PNG")
-    _atomic_write(path, lambda f: f.write(buf.tobytes()))
+    atomic_write(path, lambda f: f.write(buf.tobytes()))
 
 
 # ----------------------------------------------------------------------------- videos
@@ -210,4 +210,4 @@ def write_gif(path, frames, ms_per_frame=250, hold_ms=1500):
     ok, buf = cv2.imencodeanimation(".gif", anim)
     if not ok:
         raise OSError(f"{path}: could not encode the GIF")
-    _atomic_write(path, lambda f: f.write(buf.tobytes()))
+    atomic_write(path, lambda f: f.write(buf.tobytes()))

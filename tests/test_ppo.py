@@ -1,49 +1,15 @@
 """PPO, checkpoints and configs."""
-import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.pytree import pytree_dataclass
-from envs.world import Observation
 from lite_jax import checkpoint
 from lite_jax.config import load_config
 from lite_jax.optim import adamw
 from lite_jax.policies import make_policy
 from lite_jax.ppo import PPOConfig, init_train_state, make_update
-
-
-@dataclasses.dataclass(frozen=True)
-class _Cfg:
-    L: int = 16
-    frames_per_goal: int = 1
-
-
-@pytree_dataclass
-class _State:
-    target: jax.Array
-
-
-class GoalBandit:
-    """A one-step task with the world's API: the explored channel shows a target cell, the
-    reward is minus the goal's distance to it (in map widths). Random goals score about -0.52."""
-    config = _Cfg()
-
-    def _obs(self, target):
-        L = self.config.L
-        maps = jnp.zeros((8, L, L), jnp.uint8).at[1, target[1], target[0]].set(1)
-        return Observation(maps=maps, orientation=jnp.int32(0))
-
-    def reset(self, key, params):
-        t = jax.random.randint(key, (2,), 2, self.config.L - 2)
-        return self._obs(t), _State(t)
-
-    def step(self, key, state, action, params):
-        r = -jnp.linalg.norm(action - (state.target + 0.5)) / self.config.L
-        obs, new = self.reset(key, params)
-        return obs, new, r, jnp.bool_(True), {"coverage_ratio": -r}
+from tests.helpers import GoalBandit
 
 
 def test_ppo_learns_a_tiny_task():

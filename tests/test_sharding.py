@@ -1,0 +1,61 @@
+"""Data-parallel PPO: the env axis sharded over 4 (virtual CPU) devices gives the single-device update."""
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+CHECK = r"""
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh
+from lite_jax.optim import adamw
+from lite_jax.policies import make_policy
+from lite_jax.ppo import PPOConfig, init_train_state, make_update, shard_train_state
+from tests.helpers import GoalBandit
+
+assert jax.device_count() == 4, jax.devices()
+mesh = Mesh(np.array(jax.devices()), ("data",))
+env = GoalBandit()
+opt = adamw(1e-3, max_grad_norm=1.0)
+
+# 1. the same update on one device and on four
+cfg = PPOConfig(num_envs=8, num_steps=4, epochs=2, minibatches=2, ent_coef=0.01)
+policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64)
+ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+one = jax.jit(make_update(env, opt, cfg))
+four = jax.jit(make_update(env, opt, cfg, mesh))
+a, b = ts, shard_train_state(ts, mesh)
+for _ in range(2):
+    a, ma = one(a, None)
+    b, mb = four(b, None)
+assert b.env_state.target.sharding.spec[0] == "data"
+for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    x, y = np.asarray(x), np.asarray(y)
+    assert x.shape == y.shape
+    err = np.max(np.abs(x.astype(float) - y.astype(float)), initial=0.0)
+    assert err <= 1e-4 * (1 + np.max(np.abs(x), initial=0.0)), err
+for k in ma:
+    assert np.allclose(float(ma[k]), float(mb[k]), rtol=1e-3, atol=1e-5, equal_nan=True), (k, ma[k], mb[k])
+moved = max(float(jnp.abs(p - q).max()) for p, q in zip(jax.tree.leaves(policy), jax.tree.leaves(b.policy)))
+assert moved > 1e-4, moved   # the update did change the parameters
+
+# 2. a sharded run trains
+cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
+ts = shard_train_state(init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1)), mesh)
+update = jax.jit(make_update(env, opt, cfg, mesh))
+rewards = []
+for _ in range(40):
+    ts, m = update(ts, None)
+    rewards.append(float(m["reward"]))
+assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15, rewards
+print("ok", rewards[:3], rewards[-3:])
+"""
+
+
+def test_sharded_update_equals_single_device_and_trains():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", CHECK], env=env, cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    assert "ok" in r.stdout
