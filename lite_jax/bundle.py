@@ -1,0 +1,279 @@
+"""A self-describing policy bundle for deployment: the weights and what they mean, no pickle.
+
+  OUT_DIR/weights.safetensors  the policy's leaves, keyed by tree path (".cnn[0].weight")
+  OUT_DIR/bundle.json          format and version, the architecture (policy name, init kwargs),
+                               observation and action conventions, world config, versions,
+                               training progress, sha256 of every file
+  OUT_DIR/policy.onnx          optional (lite_jax.export)
+
+  policy, spec = load_bundle("OUT_DIR")
+  mean, log_std, value = policy(maps, orientation)       # one observation, as in training
+
+Loading needs the architectures (lite_jax.policies), not the training code nor its config.
+safetensors is written and read here by hand (8-byte little-endian header length, a JSON header
+{name: {dtype, shape, data_offsets}, "__metadata__": {str: str}}, then the raw little-endian
+bytes, https://github.com/huggingface/safetensors), so the safetensors package is not needed.
+"""
+import hashlib
+import importlib.metadata
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.world import ORIENTATION_BINS
+from lite_jax.checkpoint import atomic_write
+from lite_jax.nn import param_count
+from lite_jax.policies import N_CHANNELS, POLICIES, make_policy
+
+FORMAT = "lite-jax-bundle"
+FORMAT_VERSION = 1          # bump on any change a version-1 reader would misread
+BUNDLE_JSON = "bundle.json"
+WEIGHTS = "weights.safetensors"
+ONNX = "policy.onnx"
+MAX_HEADER = 100 << 20      # bytes, as the safetensors reference implementation
+
+# the 8 x L x L stacked map m_t, in the order of envs.world.World.observe
+CHANNELS = ["local obstacle", "local explored", "local position", "local trail",
+            "global obstacle", "global explored", "global position", "global trail"]
+ACTION = {
+    "convention": "goal (x, y) = (col, row) in the local L x L map = sigmoid(u) * L, "
+                  "u ~ N(mean, exp(log_std)) (diagonal)",
+    "sample": "as in training; the deterministic goal sigmoid(mean) * L explores worse",
+    "clip": "goal clipped to [0, L - 1e-3]",
+    "global_goal": "(row, col) = floor(agent (row, col)) - L // 2 + (y, x)",
+    "outputs": {"mean": "float32 [2]", "log_std": "float32 [2]", "value": "float32 []"},
+}
+
+_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "BF16": jnp.bfloat16,
+           "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8,
+           "U64": np.uint64, "U32": np.uint32, "U16": np.uint16, "U8": np.uint8, "BOOL": np.bool_}
+_NAMES = {np.dtype(t): n for n, t in _DTYPES.items()}
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be loaded; the message names the file, the field and what was expected."""
+
+
+# --- safetensors by hand ----------------------------------------------------------------------
+def safetensors_bytes(arrays, metadata=None):
+    """The safetensors file of {name: array} with {str: str} metadata."""
+    header, offset = {}, 0
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype not in _NAMES:
+            raise ValueError(f"{name}: dtype {a.dtype} has no safetensors name")
+        header[name] = {"dtype": _NAMES[a.dtype], "shape": list(a.shape),
+                        "data_offsets": [offset, offset + a.nbytes]}
+        offset += a.nbytes
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)          # the data starts 8-byte aligned, as the reference
+    data = b"".join(np.ascontiguousarray(a, np.asarray(a).dtype.newbyteorder("<")).tobytes()
+                    for a in arrays.values())
+    return len(text).to_bytes(8, "little") + text + data
+
+
+def read_safetensors(path):
+    """({name: np.ndarray}, metadata) of a safetensors file, every header field checked."""
+    with open(path, "rb") as f:
+        raw = f.read()
+
+    def bad(msg):
+        return BundleError(f"{path}: malformed safetensors header: {msg}")
+    if len(raw) < 8:
+        raise bad(f"expected at least 8 bytes, found {len(raw)}")
+    n = int.from_bytes(raw[:8], "little")
+    if n > min(len(raw) - 8, MAX_HEADER):
+        raise bad(f"header length {n} exceeds the file ({len(raw)} bytes) or {MAX_HEADER}")
+    try:
+        header = json.loads(raw[8:8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise bad(f"not UTF-8 JSON ({e})") from None
+    if not isinstance(header, dict):
+        raise bad("expected a JSON object")
+    metadata = header.pop("__metadata__", {})
+    if not (isinstance(metadata, dict) and all(isinstance(v, str) for v in metadata.values())):
+        raise bad("__metadata__: expected an object of strings")
+    data = memoryview(raw)[8 + n:]
+    arrays, spans = {}, []
+    for name, e in header.items():
+        if not (isinstance(e, dict) and set(e) == {"dtype", "shape", "data_offsets"}):
+            raise bad(f"{name}: expected {{dtype, shape, data_offsets}}, found {e!r}")
+        dtype, shape, offsets = e["dtype"], e["shape"], e["data_offsets"]
+        if dtype not in _DTYPES:
+            raise bad(f"{name}: dtype: expected one of {', '.join(_DTYPES)}, found {dtype!r}")
+        if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape)):
+            raise bad(f"{name}: shape: expected a list of non-negative integers, found {shape!r}")
+        dt = np.dtype(_DTYPES[dtype]).newbyteorder("<")
+        size = math.prod(shape) * dt.itemsize
+        if not (isinstance(offsets, list) and len(offsets) == 2
+                and all(type(o) is int for o in offsets) and 0 <= offsets[0]
+                and offsets[1] == offsets[0] + size <= len(data)):
+            raise bad(f"{name}: data_offsets: expected [begin, begin + {size}] within "
+                      f"{len(data)} bytes, found {offsets!r}")
+        begin, end = offsets
+        arrays[name] = np.frombuffer(data[begin:end], dt).reshape(shape).astype(dt.newbyteorder("="))
+        spans.append((begin, end))
+    end, gap = 0, bad("the tensors must cover the data without holes or overlaps")
+    for begin, stop in sorted(spans):
+        if begin != end:
+            raise gap
+        end = stop
+    if end != len(data):
+        raise gap
+    return arrays, metadata
+
+
+# --- the bundle -------------------------------------------------------------------------------
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _verify(path, sha, where):
+    if not os.path.exists(path):
+        raise BundleError(f"{path}: not found")
+    if _sha256(path) != sha:
+        raise BundleError(f"{path}: sha256 {_sha256(path)} does not match {where} {sha}: "
+                          "the file is corrupt or was changed")
+
+
+def _flat(tree):
+    return {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _tuples(x):  # JSON lists back to the tuples an init takes (its static arguments must hash)
+    if isinstance(x, list):
+        return tuple(_tuples(v) for v in x)
+    return {k: _tuples(v) for k, v in x.items()} if isinstance(x, dict) else x
+
+
+def _architecture(name, L, init_kwargs, where):
+    """The policy's pytree of ShapeDtypeStructs (no weights computed)."""
+    if name not in POLICIES:
+        raise BundleError(f"{where}: policy: expected one of {', '.join(POLICIES)}, found {name!r}")
+    try:
+        return jax.eval_shape(lambda k: make_policy(name, k, L, **_tuples(init_kwargs)),
+                              jax.random.key(0))
+    except (TypeError, ValueError) as e:
+        raise BundleError(f"{where}: init_kwargs: {init_kwargs!r} do not build policy {name!r} "
+                          f"at L={L}: {e}") from None
+
+
+def _check_tensors(arrays, like, where, what):
+    want = _flat(like)
+    missing, extra = sorted(set(want) - set(arrays)), sorted(set(arrays) - set(want))
+    if missing or extra:
+        raise BundleError(f"{where}: tensors do not match {what}: missing {missing[:5]}, "
+                          f"unexpected {extra[:5]}")
+    for k, ref in want.items():
+        a = arrays[k]
+        if a.shape != ref.shape or a.dtype != ref.dtype:
+            raise BundleError(f"{where}: tensor {k!r}: expected {ref.dtype}{list(ref.shape)} for "
+                              f"{what}, found {a.dtype}{list(a.shape)}")
+
+
+def _version(package):
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
+    """Write a bundle of ``policy`` (built by ``make_policy(name, key, L, **init_kwargs)``).
+    ``meta`` is a checkpoint's metadata as train.py writes it ({"iteration", "frames",
+    "config": {"world": WorldConfig fields}}); ``onnx``: the serialised ONNX model, if any.
+    bundle.json is written last; it returns the spec written there."""
+    world = meta["config"]["world"]
+    L, init_kwargs = int(world["L"]), dict(init_kwargs or {})
+    arrays = {k: np.asarray(v) for k, v in _flat(policy).items()}
+    what = f"policy {name!r} at L={L}"
+    _check_tensors(arrays, _architecture(name, L, init_kwargs, "save_bundle"), "save_bundle", what)
+    spec = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "policy": name, "init_kwargs": init_kwargs, "parameters": param_count(policy),
+        "observation": {
+            "L": L, "M": int(world["M"]), "cell_size": world["cell_size"],
+            "maps": f"uint8 [{N_CHANNELS}, L, L] in {{0, 1}}, arrays [row, col], rows grow with world y",
+            "channels": CHANNELS,
+            "local": "the L x L window of the global map whose top-left cell is "
+                     "floor(agent (row, col)) - L // 2; cells outside the global map are 0",
+            "global": "the M x M global map, each flag max-pooled over (M / L) x (M / L) blocks",
+            "orientation": f"int32 [] = floor((yaw mod 2 pi) / 2 pi * {ORIENTATION_BINS}), "
+                           "yaw from +col towards +row",
+            "orientation_bins": ORIENTATION_BINS,
+        },
+        "action": ACTION,
+        "world": world,
+        "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames")},
+        "versions": {"lite_jax": _version("lite-jax"), "jax": jax.__version__, "numpy": np.__version__},
+    }
+    os.makedirs(out_dir, exist_ok=True)
+    weights = os.path.join(out_dir, WEIGHTS)
+    blob = safetensors_bytes(arrays, {"format": FORMAT, "policy": name})
+    atomic_write(weights, lambda f: f.write(blob))
+    spec["weights"] = {"file": WEIGHTS, "sha256": _sha256(weights)}
+    onnx_path = os.path.join(out_dir, ONNX)
+    if onnx is not None:
+        atomic_write(onnx_path, lambda f: f.write(onnx))
+        spec["onnx"] = {"file": ONNX, "sha256": _sha256(onnx_path), "batch": "B, dynamic",
+                        "inputs": {"maps": f"uint8 [B, {N_CHANNELS}, L, L]", "orientation": "int32 [B]"},
+                        "outputs": {"mean": "float32 [B, 2]", "log_std": "float32 [B, 2]",
+                                    "value": "float32 [B]"}}
+    elif os.path.exists(onnx_path):
+        os.remove(onnx_path)          # a stale graph of an earlier export
+    text = json.dumps(spec, indent=2).encode()
+    atomic_write(os.path.join(out_dir, BUNDLE_JSON), lambda f: f.write(text))
+    return spec
+
+
+def load_bundle(path):
+    """(policy, spec) of a bundle directory (or its bundle.json). Raises BundleError on a wrong
+    checksum (of any file of the bundle), a newer format version, an unknown policy, or tensors
+    that do not match its architecture."""
+    d = path if os.path.isdir(path) else os.path.dirname(path) or "."
+    spec_path = os.path.join(d, BUNDLE_JSON)
+    try:
+        with open(spec_path) as f:
+            spec = json.load(f)
+    except FileNotFoundError:
+        raise BundleError(f"{spec_path}: not found (a bundle is a directory written by "
+                          "python -m lite_jax.export)") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{spec_path}: not JSON ({e})") from None
+
+    def field(key, ok, expected):
+        v = spec.get(key) if isinstance(spec, dict) else None
+        if not ok(v):
+            raise BundleError(f"{spec_path}: {key}: expected {expected}, found {v!r}")
+        return v
+    field("format", lambda v: v == FORMAT, repr(FORMAT))
+    version = field("format_version", lambda v: type(v) is int and v >= 1, "a positive integer")
+    if version > FORMAT_VERSION:
+        raise BundleError(f"{spec_path}: format_version: {version} is newer than this lite-jax "
+                          f"reads (<= {FORMAT_VERSION}); upgrade lite-jax")
+    name = field("policy", lambda v: isinstance(v, str), "a policy name")
+    init_kwargs = field("init_kwargs", lambda v: isinstance(v, dict), "an object")
+    L = field("observation", lambda v: isinstance(v, dict) and type(v.get("L")) is int
+              and v["L"] > 0, "an object with a positive integer L")["L"]
+    field("weights", lambda v: isinstance(v, dict) and isinstance(v.get("sha256"), str),
+          "an object with sha256")
+    for key, file in (("weights", WEIGHTS), ("onnx", ONNX)):
+        if key in spec:
+            sha = spec[key].get("sha256") if isinstance(spec[key], dict) else None
+            _verify(os.path.join(d, file), sha, f"{spec_path} {key}.sha256")
+    like = _architecture(name, L, init_kwargs, spec_path)
+    weights = os.path.join(d, WEIGHTS)
+    arrays, _ = read_safetensors(weights)
+    _check_tensors(arrays, like, weights, f"policy {name!r} at L={L}")
+    leaves = [jnp.asarray(arrays[k]) for k in _flat(like)]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), spec

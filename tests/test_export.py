@@ -1,0 +1,207 @@
+"""Export: bundles (hand-written safetensors + bundle.json), their refusals, ONNX vs JAX, the CLI."""
+import dataclasses
+import hashlib
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.pytree import pytree_dataclass
+from envs.world import WorldConfig
+from lite_jax import checkpoint
+from lite_jax.bundle import (BUNDLE_JSON, WEIGHTS, BundleError, load_bundle, read_safetensors,
+                             safetensors_bytes, save_bundle)
+from lite_jax.export import RULES, TOLERANCE, main, onnx_max_abs_diff, primitives, to_onnx
+from lite_jax.policies import POLICIES, make_policy
+
+L = 32
+
+
+def _meta(name):   # as train.py writes it beside policy.npz
+    return {"policy": name, "iteration": 3, "frames": 1536,
+            "config": {"world": dataclasses.asdict(WorldConfig(L=L, M=2 * L)), "ppo": {}, "train": {}}}
+
+
+@pytest.fixture(scope="module")
+def lite2d_bundle(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("bundle"))
+    policy = make_policy("lite2d", jax.random.key(0), L)
+    save_bundle(policy, "lite2d", _meta("lite2d"), d)
+    return d, policy
+
+
+def _same(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert x.dtype == y.dtype and np.array_equal(np.asarray(x), np.asarray(y))
+
+
+def _read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def _write_json(path, obj):
+    with open(path, "w") as f:
+        json.dump(obj, f)
+
+
+def _rewrite(d, blob):
+    """Replace the weights file and its checksum, so that the checks after the checksum run."""
+    with open(os.path.join(d, WEIGHTS), "wb") as f:
+        f.write(blob)
+    spec = _read_json(os.path.join(d, BUNDLE_JSON))
+    spec["weights"]["sha256"] = hashlib.sha256(blob).hexdigest()
+    _write_json(os.path.join(d, BUNDLE_JSON), spec)
+
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_bundle_round_trips_exactly(tmp_path, name):
+    policy = make_policy(name, jax.random.key(1), L)
+    save_bundle(policy, name, _meta(name), str(tmp_path))
+    back, spec = load_bundle(str(tmp_path))
+    _same(policy, back)
+    assert spec["policy"] == name and spec["observation"]["L"] == L
+    assert len(spec["observation"]["channels"]) == 8 and spec["training"]["frames"] == 1536
+
+
+def test_hand_written_safetensors_equals_the_package(lite2d_bundle, tmp_path):
+    st = pytest.importorskip("safetensors.numpy")
+    from safetensors import safe_open
+    d, _ = lite2d_bundle
+    mine, meta = read_safetensors(os.path.join(d, WEIGHTS))
+    theirs = st.load_file(os.path.join(d, WEIGHTS))
+    assert mine.keys() == theirs.keys()
+    for k in mine:
+        assert mine[k].dtype == theirs[k].dtype and np.array_equal(mine[k], theirs[k])
+    with safe_open(os.path.join(d, WEIGHTS), "numpy") as f:
+        assert f.metadata() == meta == {"format": "lite-jax-bundle", "policy": "lite2d"}
+    arrays = {"a": np.arange(6, dtype=np.int32).reshape(2, 3), "b": np.array([True, False]),
+              "c": np.ones((0, 4), np.float16), "d": np.array(2.5)}
+    path = str(tmp_path / "x.safetensors")
+    st.save_file(arrays, path)                     # the package's file, read by hand
+    back, _ = read_safetensors(path)
+    assert all(np.array_equal(back[k], v) and back[k].dtype == v.dtype for k, v in arrays.items())
+    assert st.load(safetensors_bytes(arrays)).keys() == arrays.keys()
+
+
+def test_corrupt_byte_is_a_checksum_error(lite2d_bundle, tmp_path):
+    d = str(tmp_path / "b")
+    save_bundle(lite2d_bundle[1], "lite2d", _meta("lite2d"), d)
+    path = os.path.join(d, WEIGHTS)
+    with open(path, "r+b") as f:          # flip a bit of the last tensor
+        f.seek(-5, os.SEEK_END)
+        byte = f.read(1)[0]
+        f.seek(-5, os.SEEK_END)
+        f.write(bytes([byte ^ 1]))
+    with pytest.raises(BundleError, match="sha256 .* does not match"):
+        load_bundle(d)
+
+
+def test_newer_format_and_unknown_policy_are_refused(lite2d_bundle, tmp_path):
+    d = str(tmp_path / "b")
+    save_bundle(lite2d_bundle[1], "lite2d", _meta("lite2d"), d)
+    spec_path = os.path.join(d, BUNDLE_JSON)
+    spec = _read_json(spec_path)
+    _write_json(spec_path, {**spec, "format_version": 99})
+    with pytest.raises(BundleError, match=r"bundle.json: format_version: 99 is newer .*\(<= 1\)"):
+        load_bundle(d)
+    _write_json(spec_path, {**spec, "policy": "lite3d"})
+    with pytest.raises(BundleError, match="policy: expected one of lite2d.*found 'lite3d'"):
+        load_bundle(d)
+
+
+def test_mismatched_tensors_are_named(lite2d_bundle, tmp_path):
+    d = str(tmp_path / "b")
+    save_bundle(lite2d_bundle[1], "lite2d", _meta("lite2d"), d)
+    arrays, _ = read_safetensors(os.path.join(d, WEIGHTS))
+    _rewrite(d, safetensors_bytes({**arrays, ".log_std": np.zeros(3, np.float32)}))
+    with pytest.raises(BundleError, match=r"tensor '.log_std': expected float32\[2\].*found float32\[3\]"):
+        load_bundle(d)
+    _rewrite(d, safetensors_bytes({k: v for k, v in arrays.items() if k != ".log_std"}))
+    with pytest.raises(BundleError, match=r"missing \['.log_std'\]"):
+        load_bundle(d)
+    _rewrite(d, (10 ** 6).to_bytes(8, "little") + b"{}")      # a header length past the file
+    with pytest.raises(BundleError, match="malformed safetensors header: header length"):
+        load_bundle(d)
+
+
+def test_every_primitive_of_every_policy_has_an_onnx_rule():   # without onnx installed too
+    for name in POLICIES:
+        assert primitives(make_policy(name, jax.random.key(0), L), L) <= set(RULES), name
+
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_onnx_matches_jax(name):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    policy = make_policy(name, jax.random.key(2), L)
+    model = to_onnx(policy, L, name).SerializeToString()
+    for batch in (1, 4):             # the batch dimension is dynamic
+        assert onnx_max_abs_diff(policy, L, model, batch=batch) <= TOLERANCE
+
+
+@pytree_dataclass
+class _Zoo:
+    """Policy-shaped: the primitives with a rule that no policy uses yet."""
+    w: jax.Array   # [5, 2]
+
+    def __call__(self, maps, orientation):
+        a, _ = jnp.split(maps[:2].astype(jnp.float32), 2)
+        y = jnp.pad(a[0], ((1, 2), (0, 3)), constant_values=0.5)
+        z = jax.lax.reduce_window(y, -jnp.inf, jax.lax.max, (3, 3), (2, 2), ((1, 1), (0, 1)))
+        o = jnp.where(orientation >= 36, orientation - 36, orientation)
+        u = jnp.stack([jnp.tanh(z).mean(), jnp.sqrt(z + 1).min(), jnp.expm1(z[:2, :2]).prod(),
+                       jnp.argmax(z.sum(0)) / L, jnp.sign(z - 0.5).mean(), (z ** 1.5).max(),
+                       jnp.where(z != 0.5, z, -z).mean(), jax.lax.clamp(0.2, o / 36, 0.8),
+                       jax.lax.select_n((o > 12).astype(jnp.int32) + (o > 24), 0.1, 0.2, 0.3),
+                       (z ** 3).mean()])
+        mean = jnp.einsum("ij,ik->k", u.reshape(5, 2), self.w) + jnp.abs(self.w).min()
+        return mean, self.w[0], u.sum()
+
+
+def test_rarer_primitives_match_jax():
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    zoo = _Zoo(jax.random.normal(jax.random.key(4), (5, 2)))
+    assert {"split", "pad", "reduce_window_max", "ge", "tanh", "sqrt", "expm1", "reduce_prod",
+            "argmax", "sign", "pow", "ne", "reduce_min", "clamp", "abs", "integer_pow",
+            "select_n"} <= primitives(zoo, L)
+    for batch in (1, 4):
+        assert onnx_max_abs_diff(zoo, L, to_onnx(zoo, L).SerializeToString(), batch) <= TOLERANCE
+
+
+@pytree_dataclass
+class _Sorted:
+    w: jax.Array
+
+    def __call__(self, maps, orientation):
+        x = jnp.sort(maps.reshape(-1).astype(jnp.float32))[:2] * self.w
+        return x, self.w, x.sum()
+
+
+def test_unsupported_primitive_is_named():
+    pytest.importorskip("onnx")
+    with pytest.raises(NotImplementedError, match="no rule for the JAX primitive 'sort'"):
+        to_onnx(_Sorted(jnp.ones(2)), L)
+
+
+def test_cli_exports_a_checkpoint(tmp_path, capsys):
+    name = "ans_global"
+    policy = make_policy(name, jax.random.key(3), L)
+    run = tmp_path / "run"
+    checkpoint.save(str(run / "policy.npz"), policy, _meta(name))
+    out = str(tmp_path / "bundle")
+    main([str(run), out])
+    back, spec = load_bundle(out)
+    _same(policy, back)
+    assert spec["world"]["M"] == 2 * L and spec["training"]["iteration"] == 3
+    has_onnx = os.path.exists(os.path.join(out, "policy.onnx"))
+    assert has_onnx == ("onnx" in spec)
+    main([str(run / "policy.npz"), out, "--no-onnx"])
+    assert not os.path.exists(os.path.join(out, "policy.onnx"))
+    with pytest.raises(SystemExit, match="nowhere: not found"):
+        main([str(tmp_path / "nowhere"), out])
