@@ -138,7 +138,7 @@ def main(argv=None):
     world = World(wc)
     key = jax.random.PRNGKey(tc.seed)
     k_pol, k_ts, k_eval = jax.random.split(key, 3)
-    policy = make_policy(tc.policy, k_pol, wc.L)
+    policy = make_policy(tc.policy, k_pol, wc.L, **({"goal_std": tc.goal_std} if tc.goal_std > 0 else {}))
     opt = adamw(tc.lr, max_grad_norm=tc.max_grad_norm)
 
     def bank_start(it):   # the bank is refreshed with never-seen floors every refresh_every iterations

@@ -15,6 +15,7 @@ class TrainConfig:
     refresh_every: int = 10        # iterations between bank refreshes
     iterations: int = 60
     lr: float = 3e-4
+    goal_std: float = 0.0          # initial pre-squash std of the goal; 0: the policy's (pi / sqrt 3)
     max_grad_norm: float = 0.5
     seed: int = 0
     eval_floors: int = 16          # held-out 'val' floors for the final comparison

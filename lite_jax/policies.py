@@ -24,7 +24,7 @@ from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock,
                          max_pool2d, orthogonal)
 
 N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
-LOG_STD_INIT = math.log(math.pi / math.sqrt(3.0))
+GOAL_STD_INIT = math.pi / math.sqrt(3.0)   # the logistic distribution's std: sigmoid(u) uniform
 
 
 # --- the Normal over pre-squash goals ---------------------------------------------------------
@@ -87,7 +87,8 @@ class Lite2D:
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
-             d_orient=8, hidden=256, attention=True, orientation=True, head="pool", d_reduce=8):
+             d_orient=8, hidden=256, attention=True, orientation=True, head="pool", d_reduce=8,
+             goal_std=GOAL_STD_INIT):
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
@@ -117,7 +118,7 @@ class Lite2D:
             actor = (Linear.init(k1, d + d_o, hidden, orthogonal(math.sqrt(2))),
                      Linear.init(k2, hidden, 1, orthogonal(0.01)))
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, reduce, actor, critic,
-                      jnp.full((2,), LOG_STD_INIT, jnp.float32), attention, orientation, head)
+                      jnp.full((2,), math.log(goal_std), jnp.float32), attention, orientation, head)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -180,7 +181,7 @@ class AnsGlobal:
 
     @staticmethod
     @jit_init
-    def init(key, L, hidden=256):
+    def init(key, L, hidden=256, goal_std=GOAL_STD_INIT):
         k = jax.random.split(key, 10)
         chans = (N_CHANNELS, 32, 64, 128, 64, 32)
         convs = tuple(Conv2d.init(k[i], chans[i], chans[i + 1], 3, 1, 1) for i in range(5))
@@ -190,7 +191,8 @@ class AnsGlobal:
         return AnsGlobal(convs, Embedding.init(k[5], N_ORIENTATIONS, 8),
                          Linear.init(k[6], n_flat + 8, hidden, h), Linear.init(k[7], hidden, 256, h),
                          Linear.init(k[8], 256, 2, orthogonal(0.01)),
-                         Linear.init(k[9], 256, 1, orthogonal(1.0)), jnp.full((2,), LOG_STD_INIT, jnp.float32))
+                         Linear.init(k[9], 256, 1, orthogonal(1.0)),
+                         jnp.full((2,), math.log(goal_std), jnp.float32))
 
     @staticmethod
     def _features_of(convs, maps):
