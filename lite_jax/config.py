@@ -1,5 +1,6 @@
 """Run configuration: defaults, YAML files and ``key=value`` overrides, strictly checked."""
 import dataclasses
+import os
 
 import yaml
 
@@ -42,20 +43,29 @@ def _coerce(key, value, default):
         raise ValueError(f"config key {key!r}: expected {t.__name__}, got {value!r}") from None
 
 
+def _read(path, depth=0):
+    """{section: {key: value}} of a YAML file; ``base: other.yaml`` (relative to the file) is read
+    first and then updated, so a variant config states only what differs."""
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
+    base = data.pop("base", None)
+    if base is not None and (not isinstance(base, str) or depth > 8):
+        raise ValueError(f"{path}: base: expected the path of another config file, got {base!r}")
+    raw = _read(os.path.join(os.path.dirname(path), base), depth + 1) if base else {s: {} for s in SECTIONS}
+    for s, vals in data.items():
+        if s not in SECTIONS:
+            raise ValueError(f"{path}: unknown section {s!r}; valid: base, {', '.join(SECTIONS)}")
+        if not isinstance(vals, dict):
+            raise ValueError(f"{path}: section {s!r} must be a mapping")
+        raw[s].update(vals)
+    return raw
+
+
 def load_config(path=None, overrides=()):
     """{section: dataclass} from defaults, an optional YAML file and ``section.key=value`` strings."""
-    raw = {s: {} for s in SECTIONS}
-    if path is not None:
-        with open(path) as f:
-            data = yaml.safe_load(f) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
-        for s, vals in data.items():
-            if s not in SECTIONS:
-                raise ValueError(f"{path}: unknown section {s!r}; valid: {', '.join(SECTIONS)}")
-            if not isinstance(vals, dict):
-                raise ValueError(f"{path}: section {s!r} must be a mapping")
-            raw[s].update(vals)
+    raw = _read(path) if path is not None else {s: {} for s in SECTIONS}
     for o in overrides:
         if "=" not in o:
             raise ValueError(f"override {o!r}: expected section.key=value")

@@ -86,3 +86,22 @@ def checkpoint_like(run_dir):
     params = EnvParams.from_floors(generate_split("small", "train", 0, 2, M=cfg["world"].M))
     pol = make_policy(cfg["train"].policy, jax.random.PRNGKey(0), cfg["world"].L)
     return init_train_state(world, pol, adamw(1e-3), params, cfg["ppo"], jax.random.PRNGKey(0))
+
+
+def test_every_shipped_config_loads_and_variants_inherit(tmp_path):
+    import glob
+    import os
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+    paper = load_config(os.path.join(root, "lite2d.yaml"))
+    for path in glob.glob(os.path.join(root, "*.yaml")):
+        cfg = load_config(path)
+        if "lite2d" in path or "ans_global" in path:   # the paper's setting, one change at most
+            assert (cfg["world"].L, cfg["world"].M, cfg["ppo"]) == (240, 480, paper["ppo"]), path
+    assert load_config(os.path.join(root, "ans_global.yaml"))["train"].policy == "ans_global"
+    assert load_config(os.path.join(root, "lite2d_no_frontier.yaml"))["world"].frontier_weight == 0
+    (tmp_path / "child.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(OSError):
+        load_config(str(tmp_path / "child.yaml"))
+    (tmp_path / "bad.yaml").write_text("base: 3\n")
+    with pytest.raises(ValueError, match="base: expected the path"):
+        load_config(str(tmp_path / "bad.yaml"))
