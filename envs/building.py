@@ -1,0 +1,550 @@
+"""Multi-floor buildings: procedural floors stacked and joined by straight stairs, as arrays.
+
+A ``Building`` is F floor maps on one grid (the cells of ``envs.floor``, 0.05 m, rows growing
+with world y; cell (r, c) covers ``origin + ([c, r] + [0, 1)) * resolution``; origin yaw is 0),
+the floors' heights, and S stairs. Each stair is a rectangle (centre, unit axis from entrance to
+exit, length along the axis, width) from a lower floor to the floor above it: the entrance is
+its bottom short side on the lower floor, the exit its top short side on the upper floor, and it
+rises in ``steps`` equal risers (the last step is flush with the upper floor).
+
+How a stair shows in the 2D floor maps (both floors it joins):
+  * its rectangle is free, NAVIGABLE and flagged STAIR on both floors;
+  * a wall ring (``RING`` cells) surrounds it on both floors, open only at the entrance on the
+    lower floor and only at the exit on the upper floor. On the upper floor the rectangle is the
+    stairwell opening (a hole in the slab, filled by the steps below): the ring is its railing,
+    so the opening is entered only from the exit, onto the stair;
+  * a landing in front of the opening is free and in the floor's NAVIGABLE component.
+The agent's floor index switches at a stair's midpoint (``step_pose``), where the map it plans
+on changes from the lower floor's (exit end closed) to the upper floor's (exit end open).
+
+Generation is numpy (not in the training loop): floors come from ``envs.procedural``, each
+shifted so the building outlines share a centre; a stair's footprint (stair, ring and both
+landings) is placed where both floors are inside the building, carved into both maps, and kept
+only if both floors' navigable spaces stay one component (at most 8% cut off) that reaches the
+stair. NAVIGABLE and EXPLORABLE are then recomputed with ``envs.floor``.
+"""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import ndimage
+
+from envs.floor import (AGENT_RADIUS, BLOCKED, CELL_SIZE, EXPLORABLE, NAVIGABLE, OCCUPIED,
+                        OUTSIDE, Floor, FloorError, _shift_any, disk_offsets,
+                        navigable_and_explorable)
+from envs.procedural import PRESETS, generate_floor
+from envs.pytree import pytree_dataclass
+
+STAIR = 16            # cell flag: a stair's footprint (free, NAVIGABLE on both floors it joins)
+FLOOR_HEIGHT = 3.0    # m between floors
+RISER = 0.17          # m, nominal step height (the count is rounded to fit the floor height)
+TREAD = 0.25          # m per step along the run: 18 steps make a 4.5 m stair
+STAIR_WIDTH = (1.0, 1.3)  # m
+RING = 3              # cells of wall around a stair (0.15 m)
+LANDING = 12          # cells of free landing in front of a stair's opening (0.6 m)
+SLAB = 0.1            # m, floor slab thickness (mesh only)
+BANK = 16             # procedural floors drawn per attempt (one shape: one compile)
+CUT_OFF = 0.08        # largest fraction of a floor's navigable space a stair may cut off
+
+
+@pytree_dataclass
+class Building:
+    cells: np.ndarray         # uint8 [F, M, M] Floor flags | STAIR
+    floor_z: np.ndarray       # float32 [F] height of each floor (m)
+    starts: np.ndarray        # int32 [F, 2] a NAVIGABLE cell (row, col) of each floor
+    start_floor: np.ndarray   # int32 [] the floor the agent starts on
+    n_floors: np.ndarray      # int32 [] floors in use (the rest is padding: all OUTSIDE)
+    resolution: np.ndarray    # float32 [] m per cell
+    origin: np.ndarray        # float32 [2] world (x, y) of cell (0, 0)'s corner
+    stair_centre: np.ndarray  # float32 [S, 2] (x, y) m
+    stair_axis: np.ndarray    # float32 [S, 2] unit vector from the entrance to the exit
+    stair_length: np.ndarray  # float32 [S] m along the axis
+    stair_width: np.ndarray   # float32 [S] m
+    stair_floors: np.ndarray  # int32 [S, 2] (from, to): the lower and the upper floor
+    stair_steps: np.ndarray   # int32 [S] risers
+    stair_on: np.ndarray      # bool [S] False for padding
+
+    def floor(self, i) -> Floor:
+        """Floor ``i`` as an ``envs.floor.Floor`` (for the 2D world; STAIR bits kept)."""
+        o = np.asarray(self.origin)
+        return Floor(cells=np.asarray(self.cells[i]), start=np.asarray(self.starts[i]),
+                     resolution=np.float32(self.resolution),
+                     origin=np.array([o[0], o[1], 0.0], np.float32))
+
+
+def stair_ends(b):
+    """(entrance, exit) [S, 2]: the midpoints of each stair's bottom and top short sides."""
+    half = (np.asarray(b.stair_length) / 2)[:, None] * np.asarray(b.stair_axis)
+    return np.asarray(b.stair_centre) - half, np.asarray(b.stair_centre) + half
+
+
+def world_to_cell(b, xy):
+    """Cell (row, col) holding world point(s) ``xy`` [..., 2]."""
+    c = np.floor((np.asarray(xy) - np.asarray(b.origin)) / float(b.resolution)).astype(np.int32)
+    return c[..., ::-1]
+
+
+def rect_mask(centre, axis, length, width, origin, resolution, M):
+    """bool [M, M]: cells whose centres lie on the rectangle (centre, unit axis, length, width)."""
+    x = origin[0] + (np.arange(M) + 0.5) * resolution - centre[0]
+    y = origin[1] + (np.arange(M) + 0.5) * resolution - centre[1]
+    along = x[None, :] * axis[0] + y[:, None] * axis[1]
+    across = -x[None, :] * axis[1] + y[:, None] * axis[0]
+    return (np.abs(along) < length / 2) & (np.abs(across) < width / 2)
+
+
+def stair_mask(b, s):
+    """bool [M, M]: the cells of stair ``s``."""
+    return rect_mask(b.stair_centre[s], b.stair_axis[s], b.stair_length[s], b.stair_width[s],
+                     np.asarray(b.origin, np.float64), float(b.resolution), b.cells.shape[-1])
+
+
+# ------------------------------------------------------------------------ agent motion (JAX)
+
+def stair_coords(b, x, y):
+    """Per stair: the distance along its axis from the entrance (m) and whether (x, y) is on it."""
+    d = jnp.stack([x, y]) - b.stair_centre
+    along = jnp.sum(d * b.stair_axis, -1) + b.stair_length / 2
+    across = d[:, 0] * -b.stair_axis[:, 1] + d[:, 1] * b.stair_axis[:, 0]
+    on = b.stair_on & (along >= 0) & (along <= b.stair_length) & (jnp.abs(across) <= b.stair_width / 2)
+    return along, on
+
+
+def height_at(b, floor, x, y):
+    """Height (m) of the ground under (x, y) for an agent on ``floor``: the floor's height, or on
+    a stair joining ``floor`` a linear ramp from the lower floor's height to the upper's."""
+    if b.stair_on.shape[0] == 0:
+        return b.floor_z[floor]
+    along, on = stair_coords(b, x, y)
+    f0, f1 = b.stair_floors[:, 0], b.stair_floors[:, 1]
+    on &= (f0 == floor) | (f1 == floor)
+    t = jnp.clip(along / b.stair_length, 0.0, 1.0)
+    ramp = b.floor_z[f0] + t * (b.floor_z[f1] - b.floor_z[f0])
+    return jnp.where(jnp.any(on), ramp[jnp.argmax(on)], b.floor_z[floor])
+
+
+def step_pose(b, floor, x, y, yaw):
+    """The agent moved to (x, y, yaw) on ``floor`` (the 2D planner's move, collision-checked on
+    that floor's map): returns (pose (x, y, z, yaw) float32 [4], floor index). On a stair the
+    floor index is the stair's lower floor on its lower half and its upper floor on its upper
+    half; z follows the stair (``height_at``)."""
+    if b.stair_on.shape[0] == 0:
+        return jnp.stack([x, y, b.floor_z[floor], yaw]).astype(jnp.float32), jnp.int32(floor)
+    along, on = stair_coords(b, x, y)
+    on &= (b.stair_floors[:, 0] == floor) | (b.stair_floors[:, 1] == floor)
+    i = jnp.argmax(on)
+    upper = along[i] >= b.stair_length[i] / 2
+    floor = jnp.where(jnp.any(on), b.stair_floors[i, upper.astype(jnp.int32)], floor)
+    z = height_at(b, floor, x, y)
+    return jnp.stack([x, y, z, yaw]).astype(jnp.float32), floor.astype(jnp.int32)
+
+
+# ------------------------------------------------------------------------------- generation
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _floors(keys, preset, M):
+    return jax.vmap(lambda k: generate_floor(k, preset, M))(keys)
+
+
+def _rng(key_or_seed):
+    if isinstance(key_or_seed, (int, np.integer)):
+        return np.random.default_rng(int(key_or_seed))
+    k = key_or_seed
+    if jnp.issubdtype(k.dtype, jax.dtypes.prng_key):
+        k = jax.random.key_data(k)
+    return np.random.default_rng(np.asarray(k).ravel().tolist())
+
+
+def _shift(cells, start, dr, dc):
+    """Move a floor map by (dr, dc) cells (OUTSIDE comes in), clamped to keep a 2-cell margin."""
+    M = cells.shape[0]
+    rr, cc = np.nonzero((cells & OUTSIDE) == 0)
+    dr = int(np.clip(dr, 2 - rr.min(), M - 3 - rr.max()))
+    dc = int(np.clip(dc, 2 - cc.min(), M - 3 - cc.max()))
+    out = np.full_like(cells, OUTSIDE)
+    src = cells[max(0, -dr):M - max(0, dr), max(0, -dc):M - max(0, dc)]
+    out[max(0, dr):M - max(0, -dr), max(0, dc):M - max(0, -dc)] = src
+    return out, np.array([start[0] + dr, start[1] + dc], np.int32)
+
+
+def _footprint(length, width):
+    """Codes of a stair's footprint in its own frame [along, across], entrance at along = 0."""
+    A, W = 2 * (LANDING + RING) + length, width + 2 * RING
+    code = np.zeros((A, W), np.uint8)                  # 0: left as it is
+    a0 = LANDING + RING                                # first stair row
+    code[LANDING:A - LANDING, :] = 2                   # ring (a wall on both floors)
+    code[a0:a0 + length, RING:RING + width] = 1        # the stair
+    code[LANDING:a0, RING:RING + width] = 3            # entrance opening (open on the lower floor)
+    code[a0 + length:A - LANDING, RING:RING + width] = 4  # exit opening (open on the upper floor)
+    code[:LANDING, RING:RING + width] = 5              # landing on the lower floor
+    code[A - LANDING:, RING:RING + width] = 6          # landing on the upper floor
+    return code
+
+
+_ORIENT = {(1, 0): lambda c: c.T, (-1, 0): lambda c: c[::-1].T,
+           (0, 1): lambda c: c, (0, -1): lambda c: c[::-1]}   # axis (x, y) -> frame [row, col]
+_FREE = {0: (1, 3, 5), 1: (1, 4, 6)}                   # codes carved free on the lower / upper floor
+_WALL = {0: (2, 4), 1: (2, 3)}
+
+
+def _component(cells, seed, radius_cells):
+    """(navigable, explorable, cut-off fraction of the free space the agent fits in)."""
+    free = (cells & BLOCKED) == 0
+    cspace = ~_shift_any(~free, disk_offsets(radius_cells))
+    nav, exp = navigable_and_explorable(free, seed, radius_cells)
+    return nav, exp, 1.0 - nav.sum() / max(cspace.sum(), 1)
+
+
+def _clear_windows(bad, h, w):
+    """bool [M - h + 1, M - w + 1]: top-left cells of h x w windows with no ``bad`` cell."""
+    ii = np.pad(np.cumsum(np.cumsum(bad, 0), 1), ((1, 0), (1, 0)))
+    return (ii[h:, w:] - ii[:-h, w:] - ii[h:, :-w] + ii[:-h, :-w]) == 0
+
+
+def _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved, radius_cells, tries):
+    """Carve one stair between floors lo and lo + 1 into a copy of ``cells``: (cells, per-floor
+    seeds, per-floor cells that must stay navigable, stair rect, footprint rect), or None if no
+    place keeps the floors whole and every stair reachable (``must``: floor -> cells so far)."""
+    code = _ORIENT[axis](_footprint(length, width))
+    h, w = code.shape
+    ok = None
+    for side, f in ((0, lo), (1, lo + 1)):             # each floor needs its part of the footprint
+        part = ~np.isin(code, (0, (6, 5)[side]))
+        rr, cc = np.nonzero(part)
+        bad = np.pad(((cells[f] & OUTSIDE) > 0) | reserved[f], 1, constant_values=True)
+        win = _clear_windows(bad, rr.max() - rr.min() + 3, cc.max() - cc.min() + 3)
+        win = win[rr.min():, cc.min():][:cells.shape[1] - h + 1, :cells.shape[2] - w + 1]
+        ok = win if ok is None else ok & win
+    pr, pc = np.nonzero(ok)
+    for k in rng.permutation(pr.size)[:tries]:
+        r0, c0 = pr[k], pc[k]
+        new, out = cells.copy(), {}
+        for side, f in ((0, lo), (1, lo + 1)):
+            win = new[f, r0:r0 + h, c0:c0 + w]
+            win[np.isin(code, _FREE[side])] &= ~np.uint8(OCCUPIED)
+            win[np.isin(code, _WALL[side])] |= OCCUPIED
+            win[code == 1] |= STAIR
+            land = tuple(np.argwhere(code == (5, 6)[side]).mean(0).astype(int) + (r0, c0))
+            mid = tuple(np.argwhere(code == 1).mean(0).astype(int) + (r0, c0))
+            sr, sc = seeds[f]
+            keep = (new[f, sr, sc] & BLOCKED) == 0 and not (r0 <= sr < r0 + h and c0 <= sc < c0 + w)
+            seed = (sr, sc) if keep else land
+            nav, _, lost = _component(new[f], seed, radius_cells)
+            targets = must.get(f, []) + [land, mid]
+            if lost > CUT_OFF or not all(nav[t] for t in targets):
+                break
+            out[f] = (np.asarray(seed, np.int32), targets)
+        else:
+            rr, cc = np.nonzero(code == 1)
+            return new, out, (r0 + rr.min(), r0 + rr.max() + 1, c0 + cc.min(), c0 + cc.max() + 1), \
+                (r0, r0 + h, c0, c0 + w)
+    return None
+
+
+def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries):
+    """One attempt: (cells, seeds, stairs), or None if a pair of floors found no stair place."""
+    keys = jax.random.split(jax.random.PRNGKey(int(rng.integers(2**31))), BANK)
+    bank = _floors(keys, preset, M)
+    bank_cells, bank_starts = np.asarray(bank.cells), np.asarray(bank.start)
+    centre = lambda c: np.argwhere((c & OUTSIDE) == 0).mean(0)
+    c0 = centre(bank_cells[0])
+
+    def take(i):
+        dr, dc = np.round(c0 - centre(bank_cells[i])).astype(int)
+        return _shift(bank_cells[i], bank_starts[i], dr, dc)
+
+    floors = [take(i) for i in range(F)]
+    cells = np.stack([f[0] for f in floors])
+    seeds = {i: f[1] for i, f in enumerate(floors)}
+    must = {}
+    reserved = np.zeros((F, M, M), bool)
+    n_steps = max(1, int(round(floor_height / RISER)))
+    length = int(round(n_steps * TREAD / CELL_SIZE))
+    stairs, spare = [], F
+    for lo in range(F - 1):
+        for k in range(2 if rng.random() < p_two_stairs else 1):
+            got = None
+            while got is None:
+                width = int(round(rng.uniform(*STAIR_WIDTH) / CELL_SIZE))
+                for a in rng.permutation(len(_ORIENT)):
+                    axis = list(_ORIENT)[a]
+                    got = _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved,
+                                       radius_cells, tries)
+                    if got is not None:
+                        break
+                if got is not None or k > 0:           # a second stair is optional
+                    break
+                if spare == BANK:
+                    return None
+                (cells[lo + 1], seeds[lo + 1]), spare = take(spare), spare + 1  # another upper floor
+            if got is None:
+                continue
+            cells, out, (r0, r1, c0_, c1), (br0, br1, bc0, bc1) = got
+            for f, (seed, targets) in out.items():
+                seeds[f], must[f] = seed, targets
+            reserved[lo:lo + 2, br0:br1, bc0:bc1] = True
+            along_y = axis[1] != 0
+            stairs.append(dict(x=(c0_ + c1) / 2 * CELL_SIZE, y=(r0 + r1) / 2 * CELL_SIZE, axis=axis,
+                               length=((r1 - r0) if along_y else (c1 - c0_)) * CELL_SIZE,
+                               width=((c1 - c0_) if along_y else (r1 - r0)) * CELL_SIZE,
+                               floors=(lo, lo + 1), steps=n_steps))
+    return cells, seeds, stairs
+
+
+def _stair_fields(stairs):
+    """Building's stair_* arrays from dicts x, y, axis, length, width, floors, steps."""
+    col = lambda k, dt, shape=(): np.array([s[k] for s in stairs], dt).reshape((len(stairs),) + shape)
+    return dict(stair_centre=np.stack([col("x", np.float32), col("y", np.float32)], -1),
+                stair_axis=col("axis", np.float32, (2,)), stair_length=col("length", np.float32),
+                stair_width=col("width", np.float32), stair_floors=col("floors", np.int32, (2,)),
+                stair_steps=col("steps", np.int32), stair_on=np.ones(len(stairs), bool))
+
+
+def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
+                      floor_height=FLOOR_HEIGHT, p_two_stairs=0.3, p_start_above=0.35,
+                      agent_radius=AGENT_RADIUS, tries=12, attempts=8) -> Building:
+    """A procedural building (numpy arrays), deterministic in ``key_or_seed`` (int or PRNG key).
+
+    ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan on an M x M
+    grid (default the preset's M). Floor i+1 is reached from floor i by one stair, or by two with
+    probability ``p_two_stairs``; with probability ``p_start_above`` the agent starts on a floor
+    above the ground floor, so a stair goes down from its start floor. A floor pair where no
+    stair fits (``tries`` places per direction) swaps the upper floor for a fresh one; after
+    ``attempts`` fresh sets of floors, FloorError.
+    """
+    rng = _rng(key_or_seed)
+    M = M or PRESETS[preset].default_M
+    F = int(n_floors or rng.integers(2, 5))
+    if not 1 <= F <= BANK // 2:
+        raise FloorError(f"generate_building: n_floors is {F}; expected 1 to {BANK // 2}")
+    radius_cells = agent_radius / CELL_SIZE
+    for _ in range(attempts):
+        got = _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries)
+        if got is not None:
+            break
+    else:
+        raise FloorError(f"generate_building({key_or_seed!r}): no place for the stairs in "
+                         f"{attempts} sets of {preset} floors (M={M}); expected a larger M or preset")
+    cells, seeds, stairs = got
+    for f in range(F):                                 # final flags of every floor
+        nav, exp, _ = _component(cells[f], seeds[f], radius_cells)
+        cells[f] &= np.uint8(BLOCKED | STAIR)
+        cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8)
+        cells[f] |= np.where(exp, EXPLORABLE, 0).astype(np.uint8)
+    start_floor = int(rng.integers(1, F)) if F > 1 and rng.random() < p_start_above else 0
+    return Building(
+        cells=cells, floor_z=(np.arange(F) * floor_height).astype(np.float32),
+        starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32),
+        start_floor=np.int32(start_floor), n_floors=np.int32(F), resolution=np.float32(CELL_SIZE),
+        origin=np.zeros(2, np.float32), **_stair_fields(stairs))
+
+
+def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.0, 0.0),
+                  start_floor=0, agent_radius=AGENT_RADIUS) -> Building:
+    """A Building from per-floor cells (uint8 [F, M, M] with OCCUPIED / OUTSIDE / STAIR set) and
+    stairs (dicts x, y, axis, length, width, floors, steps). Each floor's NAVIGABLE component is
+    its largest one, seeded at the cell of it nearest its centroid."""
+    cells = np.array(cells, np.uint8) & np.uint8(BLOCKED | STAIR)
+    radius_cells = agent_radius / resolution
+    starts = []
+    for f in range(cells.shape[0]):
+        free = (cells[f] & BLOCKED) == 0
+        cspace = ~_shift_any(~free, disk_offsets(radius_cells))
+        labels, n = ndimage.label(cspace, structure=np.ones((3, 3), bool))
+        if n == 0:
+            raise FloorError(f"make_building: floor {f} has no free cell the agent fits in "
+                             f"(radius {agent_radius} m)")
+        rr, cc = np.nonzero(labels == np.argmax(np.bincount(labels.ravel())[1:]) + 1)
+        i = np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2)
+        starts.append((rr[i], cc[i]))
+        nav, exp = navigable_and_explorable(free, starts[-1], radius_cells)
+        cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8) | np.where(exp, EXPLORABLE, 0).astype(np.uint8)
+    return Building(
+        cells=cells, floor_z=np.asarray(floor_z, np.float32), starts=np.array(starts, np.int32),
+        start_floor=np.int32(start_floor), n_floors=np.int32(cells.shape[0]),
+        resolution=np.float32(resolution), origin=np.asarray(origin, np.float32),
+        **_stair_fields(stairs))
+
+
+def pad_building(b, n_floors, n_stairs) -> Building:
+    """Pad to ``n_floors`` floors (all OUTSIDE, a storey apart) and ``n_stairs`` stairs (off), so
+    buildings stack into one batch (``jax.tree.map(np.stack, ...)``)."""
+    F, S = b.cells.shape[0], b.stair_on.shape[0]
+    if F > n_floors or S > n_stairs:
+        raise FloorError(f"pad_building: building has {F} floors and {S} stairs; expected at most "
+                         f"{n_floors} and {n_stairs}")
+    pf, ps = n_floors - F, n_stairs - S
+    top = b.floor_z[-1] if F else 0.0
+    pad = lambda x, n, v=0: np.concatenate([x, np.full((n,) + x.shape[1:], v, x.dtype)])
+    return Building(
+        cells=pad(b.cells, pf, OUTSIDE),
+        floor_z=np.concatenate([b.floor_z, top + FLOOR_HEIGHT * np.arange(1, pf + 1)]).astype(np.float32),
+        starts=pad(b.starts, pf), start_floor=b.start_floor, n_floors=b.n_floors,
+        resolution=b.resolution, origin=b.origin,
+        stair_centre=pad(b.stair_centre, ps), stair_axis=pad(b.stair_axis, ps, 1.0),
+        stair_length=pad(b.stair_length, ps, 1.0), stair_width=pad(b.stair_width, ps),
+        stair_floors=pad(b.stair_floors, ps), stair_steps=pad(b.stair_steps, ps, 1),
+        stair_on=pad(b.stair_on, ps, False))
+
+
+def stack_buildings(buildings) -> Building:
+    """One batch (leading axis) of buildings padded to the largest floor and stair counts."""
+    F = max(b.cells.shape[0] for b in buildings)
+    S = max(b.stair_on.shape[0] for b in buildings)
+    padded = [pad_building(b, F, S) for b in buildings]
+    return jax.tree.map(lambda *x: np.stack(x), *padded)
+
+
+# ------------------------------------------------------------------------------------ meshes
+
+def merge_rects(mask):
+    """A bool mask as disjoint rectangles (r0, r1, c0, c1): row runs merged down the rows."""
+    rects, open_ = [], {}
+    for r in range(mask.shape[0] + 1):
+        row = np.concatenate([[False], mask[r] if r < mask.shape[0] else [], [False]]).astype(np.int8)
+        d = np.diff(row)
+        runs = set(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]))
+        for run in list(open_):
+            if run not in runs:
+                rects.append((open_.pop(run), r) + run)
+        for run in runs - open_.keys():
+            open_[run] = r
+    return rects
+
+
+def building_boxes(b):
+    """Every box of the building: (centre [N, 3], half size [N, 3], yaw [N], group [N]); group 0
+    walls (OCCUPIED cells, floor to the slab above), 1 floor slabs (holes over stairs),
+    2 stair steps. Uses floors < n_floors and stairs that are on."""
+    F, res, o = int(b.n_floors), float(b.resolution), np.asarray(b.origin, np.float64)
+    z = np.asarray(b.floor_z, np.float64)
+    storey = np.diff(z[:F]) if F > 1 else np.array([FLOOR_HEIGHT])
+    storey = np.append(storey, storey[-1])
+    on = np.nonzero(b.stair_on)[0]
+    boxes = []
+
+    def cell_box(rect, z0, z1, group):
+        r0, r1, c0, c1 = rect
+        boxes.append(((o[0] + (c0 + c1) / 2 * res, o[1] + (r0 + r1) / 2 * res, (z0 + z1) / 2),
+                      ((c1 - c0) * res / 2, (r1 - r0) * res / 2, (z1 - z0) / 2), 0.0, group))
+
+    for f in range(F):
+        cells = np.asarray(b.cells[f])
+        for rect in merge_rects((cells & OCCUPIED) > 0):
+            cell_box(rect, z[f], z[f] + storey[f] - SLAB, 0)
+        slab = (cells & OUTSIDE) == 0
+        for s in on:
+            if b.stair_floors[s, 1] == f:
+                slab &= ~stair_mask(b, s)
+        for rect in merge_rects(slab):
+            cell_box(rect, z[f] - SLAB, z[f], 1)
+    for s in on:
+        (f0, f1), n = b.stair_floors[s], int(b.stair_steps[s])
+        ax, L, W = np.asarray(b.stair_axis[s], np.float64), float(b.stair_length[s]), float(b.stair_width[s])
+        rise, run = (z[f1] - z[f0]) / n, L / n
+        yaw = float(np.arctan2(ax[1], ax[0]))
+        for k in range(n):
+            a = -L / 2 + (k + 0.5) * run
+            top = z[f0] + (k + 1) * rise
+            xy = np.asarray(b.stair_centre[s], np.float64) + a * ax
+            boxes.append(((xy[0], xy[1], (z[f0] + top) / 2), (run / 2, W / 2, (top - z[f0]) / 2),
+                          yaw, 2))
+    centre, half, yaw, group = zip(*boxes)
+    return (np.array(centre), np.array(half), np.array(yaw), np.array(group, np.int32))
+
+
+GROUP_NAMES = ("walls", "floors", "stairs")
+GROUP_RGBA = ((0.75, 0.75, 0.72, 1.0), (0.55, 0.45, 0.35, 1.0), (0.9, 0.3, 0.2, 1.0))
+
+
+def _yaw_matrix(yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def building_mesh(b):
+    """A trimesh.Scene of three meshes, ``walls``, ``floors`` and ``stairs`` (z up, metres)."""
+    import trimesh
+    centre, half, yaw, group = building_boxes(b)
+    scene = trimesh.Scene()
+    for g, name in enumerate(GROUP_NAMES):
+        parts = []
+        for i in np.nonzero(group == g)[0]:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = _yaw_matrix(yaw[i]), centre[i]
+            parts.append(trimesh.creation.box(extents=2 * half[i], transform=T))
+        if parts:
+            mesh = trimesh.util.concatenate(parts)
+            mesh.visual.face_colors = (np.array(GROUP_RGBA[g]) * 255).astype(np.uint8)
+            scene.add_geometry(mesh, geom_name=name)
+    return scene
+
+
+Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)  # z-up -> y-up
+
+
+def export_building(b, path):
+    """Write the building's mesh: GLB (y up, as glTF specifies), OBJ or PLY (z up)."""
+    scene = building_mesh(b)
+    path = str(path)
+    if path.lower().endswith((".glb", ".gltf")):
+        scene.apply_transform(Y_UP)
+        scene.export(path)
+    else:
+        scene.to_mesh().export(path)
+    return path
+
+
+# --------------------------------------------------------------------------------- MJX scene
+
+@pytree_dataclass
+class SceneArrays:
+    """The per-building arrays of an MJX scene (vmap over a leading axis for a batch)."""
+    geom_size: jnp.ndarray   # float32 [G, 3] box half sizes
+    geom_xpos: jnp.ndarray   # float32 [G, 3] box centres
+    geom_xmat: jnp.ndarray   # float32 [G, 3, 3] box orientations
+    geom_label: jnp.ndarray  # int32 [G] 0 padding, 1 wall, 2 floor, 3 stair
+
+
+LABEL_NONE, LABEL_WALL, LABEL_FLOOR, LABEL_STAIR = 0, 1, 2, 3
+PAD_POS = (0.0, 0.0, -1.0e4)   # padding boxes: tiny and far below, never within a sensor's range
+
+
+def mjx_scene(b, max_geoms=None):
+    """(mujoco.MjModel, SceneArrays) of the building's boxes, padded to ``max_geoms`` boxes.
+
+    Geom groups: walls 0, floors 1, stairs 2 (label = group + 1). Buildings padded to the same
+    ``max_geoms`` share one model's static shapes: ``envs.depth`` uses any one of their models
+    with each building's SceneArrays (geom_xpos / geom_xmat are written into the Data directly,
+    the scene being static)."""
+    import mujoco
+    centre, half, yaw, group = building_boxes(b)
+    n = len(group)
+    G = max_geoms or n
+    if n > G:
+        raise FloorError(f"mjx_scene: building has {n} boxes; max_geoms is {G} (expected >= {n})")
+    mats = "".join(f'<material name="{g}" rgba="{" ".join(map(str, c))}"/>'
+                   for g, c in zip(GROUP_NAMES, GROUP_RGBA))
+    geoms = []
+    for i in range(G):
+        if i < n:
+            num = lambda v: " ".join(f"{float(x):.9g}" for x in v)
+            q = (np.cos(yaw[i] / 2), 0, 0, np.sin(yaw[i] / 2))
+            g = int(group[i])
+            geoms.append(f'<geom type="box" pos="{num(centre[i])}" size="{num(half[i])}" '
+                         f'quat="{num(q)}" group="{g}" material="{GROUP_NAMES[g]}"/>')
+        else:
+            geoms.append(f'<geom type="box" pos="{PAD_POS[0]} {PAD_POS[1]} {PAD_POS[2]}" '
+                         f'size="0.001 0.001 0.001" group="3" material="walls"/>')
+    xml = (f'<mujoco model="building"><asset>{mats}</asset><worldbody>{"".join(geoms)}'
+           f'</worldbody></mujoco>')
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    label = np.zeros(G, np.int32)
+    label[:n] = group + 1
+    return m, SceneArrays(geom_size=m.geom_size.astype(np.float32),
+                          geom_xpos=d.geom_xpos.astype(np.float32),
+                          geom_xmat=d.geom_xmat.reshape(G, 3, 3).astype(np.float32),
+                          geom_label=label)

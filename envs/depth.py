@@ -1,0 +1,63 @@
+"""An RGB-free depth camera in 3D buildings via ``mjx.ray``, with the hit geom's semantic label.
+
+A pinhole camera (square pixels, horizontal FOV ``hfov_deg``, no pitch or roll) at
+``camera_height`` above the agent's ground z looks along its yaw. Pixel (v, u) has the camera-
+frame direction forward + a right + b up with a = (u + 0.5 - W/2) / f, b = -(v + 0.5 - H/2) / f,
+f = (W/2) / tan(hfov/2): the forward component is 1, so ``mjx.ray``'s distance along that vector
+is the depth along the optical axis (z-depth, as a depth camera reports it). Pixels with no hit
+within ``range_m`` (z-depth) read ``inf`` and label 0. Labels are the simulator's semantic
+sensor: 1 wall, 2 floor, 3 stair (``envs.building`` geom groups + 1), 0 nothing.
+
+``depth_camera`` is one building and one pose; ``jax.vmap`` it over buildings (their
+``SceneArrays`` and poses) with one shared mjx Model (every building padded to the same geom
+count). ``mjx.ray`` tests every geom per ray (no acceleration structure): cost ~ H x W x geoms.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+CAMERA_HEIGHT = 0.88   # m above the ground (a quadruped's / Habitat agent's camera)
+HFOV_DEG = 79.0
+RANGE_M = 5.0
+
+
+def focal(width, hfov_deg):
+    return (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+
+
+def pixel_rays(height, width, hfov_deg):
+    """float32 [H, W, 3] camera-frame directions (forward = 1, right, up) of the pixel centres."""
+    f = focal(width, hfov_deg)
+    a = (jnp.arange(width) + 0.5 - width / 2) / f
+    b = -(jnp.arange(height) + 0.5 - height / 2) / f
+    return jnp.stack(jnp.broadcast_arrays(jnp.ones((height, width)), a[None, :], b[:, None]), -1)
+
+
+def camera_frame(pose, camera_height=CAMERA_HEIGHT):
+    """(position [3], rotation [3, 3] with columns forward, right, up) of the camera at ``pose``
+    (x, y, z, yaw); z is the ground under the agent."""
+    c, s = jnp.cos(pose[3]), jnp.sin(pose[3])
+    rot = jnp.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, 1.0]])
+    return jnp.stack([pose[0], pose[1], pose[2] + camera_height]), rot
+
+
+def scene_model(mj_model):
+    """The mjx Model shared by every building padded to mj_model's geom count."""
+    return mjx.put_model(mj_model)
+
+
+def depth_camera(model, scene, pose, *, height=64, width=80, hfov_deg=HFOV_DEG, range_m=RANGE_M,
+                 camera_height=CAMERA_HEIGHT):
+    """(depth float32 [H, W] z-depth in m, inf beyond range; label int32 [H, W]) at ``pose``
+    (x, y, z, yaw) in the building of ``scene`` (``envs.building.SceneArrays``)."""
+    m = model.replace(geom_size=scene.geom_size)
+    d = mjx.make_data(model).replace(geom_xpos=scene.geom_xpos, geom_xmat=scene.geom_xmat)
+    pos, rot = camera_frame(pose, camera_height)
+    vec = pixel_rays(height, width, hfov_deg).reshape(-1, 3) @ rot.T
+    dist, geom = jax.vmap(lambda v: mjx.ray(m, d, pos, v))(vec)
+    hit = (geom >= 0) & (dist <= range_m)
+    depth = jnp.where(hit, dist, jnp.inf).astype(jnp.float32)
+    label = jnp.where(hit, scene.geom_label[jnp.maximum(geom, 0)], 0)
+    return depth.reshape(height, width), label.reshape(height, width).astype(jnp.int32)

@@ -1,0 +1,235 @@
+"""Real building meshes (GLB / OBJ / PLY, e.g. a scanned building) -> Building.
+
+  1. Up axis: the axis whose perpendicular faces gather in the fewest levels (floors, slabs and
+     ceilings lie at a few heights; walls at many positions): the share of their area in the
+     LEVELS fullest 0.1 m bins. ``up="auto"`` takes the best axis and fails when the runner-up
+     is within AMBIGUOUS; a given ``up`` fails when another axis is clearly better. The mesh is
+     then turned to z up (y up: (x, y, z) -> (x, -z, y)).
+  2. Floor heights: the histogram of upward-facing face area over height; a level is a floor if
+     the agent's disk fits on ``min_floor_area`` m^2 of it (wall and furniture tops do not) and on
+     at least a quarter of the best floor's area; levels closer than ``min_storey`` merge.
+  3. Occupancy per floor: sections at ``slice_heights`` above the floor (the agent's height band),
+     each rasterised at the cell centres by the winding number of its oriented segments (so
+     boxes touching face to face are one solid), plus the cells just behind each segment (sampled at most every half cell) (walls
+     of a scan are single surfaces); the union over heights is OCCUPIED.
+  4. Stairs: upward faces strictly between two consecutive floors form connected regions; a
+     region whose heights span half the storey or more in at least 3 levels is a stair. Its
+     rectangle is the region's minimum rotated rectangle, lengthened by one tread at its top (the
+     top step is flush with the upper floor), its axis points up the heights. Stair cells are free
+     and STAIR on both floors.
+  5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
+Every problem raises FloorError naming the file and what was expected.
+"""
+import numpy as np
+import shapely
+import trimesh
+
+from envs.building import STAIR, Building, make_building, rect_mask
+from envs.floor import AGENT_RADIUS, CELL_SIZE, OCCUPIED, OUTSIDE, FloorError, _shift_any, disk_offsets
+
+AXES = "xyz"
+LEVELS = 12          # bins that count as "few levels" for the up-axis score
+AMBIGUOUS = 0.1      # a runner-up axis within this score of the best makes "auto" fail
+FLAT = 0.98          # |cos| between a face normal and an axis for "perpendicular"
+TO_Z_UP = {"x": [[0, 1, 0], [0, 0, 1], [1, 0, 0]], "y": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
+           "z": np.eye(3)}
+
+
+def read_mesh(path):
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as e:  # trimesh raises many kinds
+        raise FloorError(f"{path}: cannot read a mesh ({type(e).__name__}: {e}); "
+                         f"expected a GLB, OBJ or PLY file") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise FloorError(f"{path}: no triangles; expected a mesh of a building")
+    return mesh
+
+
+def up_scores(mesh):
+    """Per axis x, y, z: the share of the area of faces perpendicular to it in its LEVELS
+    fullest 0.1 m bins (1.0: all in a few levels, as floors are)."""
+    scores = []
+    for a in range(3):
+        flat = np.abs(mesh.face_normals[:, a]) > FLAT
+        w = mesh.area_faces[flat]
+        if w.sum() == 0:
+            scores.append(0.0)
+            continue
+        h = mesh.triangles_center[flat, a]
+        bins = np.floor((h - h.min()) / 0.1).astype(np.int64)
+        scores.append(float(np.sort(np.bincount(bins, w))[::-1][:LEVELS].sum() / w.sum()))
+    return np.array(scores)
+
+
+def check_scale(mesh, path):
+    size = float(np.max(mesh.extents))
+    if not 1.0 <= size <= 1000.0:
+        raise FloorError(f"{path}: the mesh is {size:.4g} units across; expected metres (a building "
+                         f"1 m to 1 km across): rescale it (millimetres or centimetres?)")
+
+
+def choose_up(mesh, up, path):
+    s = up_scores(mesh)
+    best = int(np.argmax(s))
+    if up == "auto":
+        second = np.sort(s)[-2]
+        if s[best] - second < AMBIGUOUS:
+            raise FloorError(f"{path}: up axis ambiguous (level scores x, y, z = "
+                             f"{np.round(s, 2).tolist()}); expected up='x', 'y' or 'z'")
+        return AXES[best]
+    if up not in AXES:
+        raise FloorError(f"{path}: up is {up!r}; expected 'x', 'y', 'z' or 'auto'")
+    if s[best] - s[AXES.index(up)] >= AMBIGUOUS:
+        raise FloorError(f"{path}: up='{up}' contradicts the mesh: its horizontal surfaces say "
+                         f"up='{AXES[best]}' (level scores x, y, z = {np.round(s, 2).tolist()})")
+    return up
+
+
+def raster_faces(tris, origin, resolution, M):
+    """bool [M, M]: cells whose centres lie in the union of triangles ``tris`` [T, 3, >=2]."""
+    if len(tris) == 0:
+        return np.zeros((M, M), bool)
+    polys = shapely.polygons(np.asarray(tris)[:, :, :2])
+    polys = polys[shapely.area(polys) > 1e-10]
+    shape = shapely.union_all(shapely.make_valid(polys))
+    x = origin[0] + (np.arange(M) + 0.5) * resolution
+    y = origin[1] + (np.arange(M) + 0.5) * resolution
+    X, Y = np.meshgrid(x, y)
+    return shapely.contains_xy(shape, X, Y)
+
+
+def section_occupancy(mesh, z, origin, resolution, M):
+    """bool [M, M]: cells inside the solid cut by the plane at height z (winding number at the
+    cell centres), or just behind a cut segment."""
+    segs, faces = trimesh.intersections.mesh_plane(mesh, plane_normal=[0, 0, 1],
+                                                   plane_origin=[0, 0, z], return_faces=True)
+    occ = np.zeros((M, M), bool)
+    if len(segs) == 0:
+        return occ
+    n = mesh.face_normals[faces][:, :2]
+    keep = np.linalg.norm(n, axis=1) > 0.1                   # nearly horizontal faces: no wall
+    p = (segs[keep, :, :2] - origin) / resolution            # cell units
+    n = n[keep]
+    # winding: a crossing of the row line y = r + 0.5 at x enters the solid going +x if n_x < 0
+    y0, y1 = np.minimum(p[:, 0, 1], p[:, 1, 1]), np.maximum(p[:, 0, 1], p[:, 1, 1])
+    r0 = np.clip(np.ceil(y0 - 0.5), 0, M).astype(int)        # rows with y0 <= r + 0.5 < y1
+    r1 = np.clip(np.ceil(y1 - 0.5), 0, M).astype(int)
+    k = np.repeat(np.arange(len(p)), r1 - r0)
+    rows = np.arange(k.size) - np.repeat(np.cumsum(r1 - r0) - (r1 - r0), r1 - r0) + r0[k]
+    a, b = p[k, 0], p[k, 1]
+    x = a[:, 0] + (rows + 0.5 - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    col = np.clip(np.ceil(x - 0.5), 0, M).astype(int)        # first cell centre right of x
+    diff = np.zeros((M, M + 1))
+    np.add.at(diff, (rows, col), -np.sign(n[k, 0]))
+    occ |= np.cumsum(diff, 1)[:, :M] > 0.5
+    # just behind each segment (a single-surface wall)
+    length = np.linalg.norm(p[:, 1] - p[:, 0], axis=1)
+    t = [(np.arange(k) + 0.5) / k for k in np.maximum(1, np.ceil(2 * length).astype(int))]
+    idx = np.repeat(np.arange(len(p)), [len(v) for v in t])
+    t = np.concatenate(t)[:, None]
+    q = p[idx, 0] + t * (p[idx, 1] - p[idx, 0]) - 0.02 * n[idx] / np.linalg.norm(n[idx], axis=1)[:, None]
+    cell = np.floor(q).astype(int)
+    ok = np.all((cell >= 0) & (cell < M), 1)
+    occ[cell[ok, 1], cell[ok, 0]] = True
+    return occ
+
+
+def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_radius):
+    """Floor heights (sorted) and their floor masks, from the upward faces' area histogram."""
+    up = mesh.face_normals[:, 2] > FLAT
+    tris, h, w = mesh.triangles[up], mesh.triangles_center[up, 2], mesh.area_faces[up]
+    if w.size == 0:
+        return [], []
+    bins = np.round(h / 0.05).astype(np.int64)
+    hist = np.bincount(bins - bins.min(), w)
+    peaks = [i for i in np.argsort(hist)[::-1] if hist[i] >= min_floor_area / 2]
+    offs = disk_offsets(agent_radius / resolution)
+    levels = []
+    for i in peaks:
+        z = (i + bins.min()) * 0.05
+        if any(abs(z - lz) < min_storey for lz, _, _ in levels):
+            continue
+        near = np.abs(h - z) <= 0.05
+        mask = raster_faces(tris[near], origin, resolution, M)
+        walkable = (~_shift_any(~mask, offs)).sum() * resolution ** 2
+        if walkable >= min_floor_area:
+            levels.append((float(np.average(h[near], weights=w[near])), walkable, mask))
+    best = max((a for _, a, _ in levels), default=0.0)
+    levels = sorted((z, m) for z, a, m in levels if a >= best / 4)
+    return [z for z, _ in levels], [m for _, m in levels]
+
+
+def find_stairs(mesh, floor_z, margin=(0.05, 0.15)):
+    """Stairs (dicts for make_building) between consecutive floors."""
+    up = mesh.face_normals[:, 2] > FLAT
+    tris, c = mesh.triangles[up], mesh.triangles_center[up]
+    stairs = []
+    for i in range(len(floor_z) - 1):
+        z0, z1 = floor_z[i], floor_z[i + 1]
+        sel = (c[:, 2] > z0 + margin[0]) & (c[:, 2] < z1 - margin[1])
+        if not sel.any():
+            continue
+        polys = shapely.polygons(tris[sel][:, :, :2])
+        region = shapely.union_all(shapely.make_valid(polys[shapely.area(polys) > 1e-10]))
+        for part in getattr(region, "geoms", [region]):
+            inside = shapely.contains_xy(part.buffer(1e-6), c[sel, 0], c[sel, 1])
+            hz = c[sel][inside, 2]
+            levels = np.unique(np.round(hz, 2))
+            if levels.size < 3 or hz.max() - hz.min() < 0.5 * (z1 - z0):
+                continue
+            corners = np.asarray(shapely.oriented_envelope(part).exterior.coords)[:4]
+            e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
+            axis, width = (e1, np.linalg.norm(e2)) if np.linalg.norm(e1) >= np.linalg.norm(e2) \
+                else (e2, np.linalg.norm(e1))
+            length = np.linalg.norm(axis)
+            axis = axis / length
+            centre = corners.mean(0)
+            along = (c[sel][inside, :2] - centre) @ axis
+            if np.sum(along * (hz - hz.mean())) < 0:
+                axis = -axis
+            tread = length / levels.size
+            stairs.append(dict(x=centre[0] + axis[0] * tread / 2, y=centre[1] + axis[1] * tread / 2,
+                               axis=axis, length=length + tread, width=width, floors=(i, i + 1),
+                               steps=levels.size + 1))
+    return stairs
+
+
+def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_SIZE,
+                       slice_heights=(0.3, 0.9, 1.4), min_floor_area=4.0, min_storey=1.8,
+                       agent_radius=AGENT_RADIUS) -> Building:
+    """A Building from a mesh file in metres (GLB / OBJ / PLY via trimesh); ``up`` is "x", "y",
+    "z" or "auto". The grid (``origin`` (x, y) of cell (0, 0) in the z-up frame, M x M cells of
+    ``resolution``) defaults to the mesh's footprint with 0.5 m of margin."""
+    mesh = read_mesh(path)
+    check_scale(mesh, path)
+    up = choose_up(mesh, up, path)
+    mesh.vertices = mesh.vertices @ np.asarray(TO_Z_UP[up], float).T
+    lo, hi = mesh.bounds[0, :2], mesh.bounds[1, :2]
+    if origin is None:
+        origin = np.floor((lo - 0.5) / resolution) * resolution
+    origin = np.asarray(origin, float)
+    if M is None:
+        M = int(np.ceil((np.max(hi - origin) + 0.5) / resolution / 8) * 8)
+    floor_z, floor_mask = floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey,
+                                       agent_radius)
+    if not floor_z:
+        raise FloorError(f"{path}: no floor found (up='{up}'); expected an upward-facing surface "
+                         f"where the agent (radius {agent_radius} m) fits on {min_floor_area} m^2")
+    F = len(floor_z)
+    stairs = find_stairs(mesh, floor_z)
+    cells = np.zeros((F, M, M), np.uint8)
+    for f in range(F):
+        occ = np.zeros((M, M), bool)
+        for dz in slice_heights:
+            occ |= section_occupancy(mesh, floor_z[f] + dz, origin, resolution, M)
+        stair = np.zeros((M, M), bool)
+        for st in stairs:
+            if f in st["floors"]:
+                stair |= rect_mask((st["x"], st["y"]), st["axis"], st["length"], st["width"],
+                                   origin, resolution, M)
+        occ &= ~stair
+        cells[f] = np.where(occ, OCCUPIED, np.where(floor_mask[f] | stair, 0, OUTSIDE))
+        cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)
+    return make_building(cells, floor_z, stairs, resolution=resolution, origin=origin,
+                         agent_radius=agent_radius)

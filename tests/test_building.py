@@ -1,0 +1,234 @@
+"""Buildings (envs/building.py), their meshes and import (envs/mesh_import.py), the mjx depth
+camera (envs/depth.py) and semantic mapping (envs/semantic_map.py)."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+from scipy import ndimage
+
+from envs import depth, semantic_map
+from envs.building import (LABEL_STAIR, STAIR, building_boxes, export_building,
+                           generate_building, height_at, make_building, mjx_scene, stack_buildings,
+                           stair_ends, stair_mask, step_pose, world_to_cell)
+from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
+                        navigable_and_explorable)
+from envs.mesh_import import load_building_mesh
+from envs.sensor import EXPLORED, OBSTACLE
+
+SEEDS = range(8)
+RADIUS_CELLS = 0.18 / 0.05
+
+
+@pytest.fixture(scope="module")
+def buildings():
+    return [generate_building(s) for s in SEEDS]
+
+
+def cell_centre(b, rc):
+    return np.asarray(b.origin) + (np.asarray(rc)[::-1] + 0.5) * float(b.resolution)
+
+
+def test_generation_is_deterministic(buildings):
+    again = generate_building(SEEDS[1])
+    for x, y in zip(jax.tree.leaves(buildings[1]), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_floors_are_valid_and_reach_their_stairs(buildings):
+    for b in buildings:
+        F = int(b.n_floors)
+        assert 2 <= F <= 4 and b.cells.shape[0] == F and 0 <= b.start_floor < F
+        np.testing.assert_allclose(b.floor_z, 3.0 * np.arange(F))
+        for f in range(F):
+            c = b.cells[f]
+            free = (c & BLOCKED) == 0
+            nav, exp = navigable_and_explorable(free, b.starts[f], RADIUS_CELLS)
+            np.testing.assert_array_equal((c & NAVIGABLE) > 0, nav)
+            np.testing.assert_array_equal((c & EXPLORABLE) > 0, exp)
+            assert ndimage.label(nav, structure=np.ones((3, 3)))[1] == 1
+            assert not np.any((c & STAIR) & (c & BLOCKED))
+        entrance, exit_ = stair_ends(b)
+        for s in range(len(b.stair_on)):
+            lo, hi = b.stair_floors[s]
+            assert hi == lo + 1
+            on = stair_mask(b, s)
+            for f in (lo, hi):                           # the stair is NAVIGABLE on both floors
+                assert np.all(b.cells[f][on] & STAIR)
+                assert np.mean((b.cells[f][on] & NAVIGABLE) > 0) > 0.5
+            ax = b.stair_axis[s]
+            before = world_to_cell(b, entrance[s] - 0.3 * ax)   # the landings are reachable
+            after = world_to_cell(b, exit_[s] + 0.3 * ax)
+            assert b.cells[lo][tuple(before)] & NAVIGABLE and b.cells[hi][tuple(after)] & NAVIGABLE
+            # the ring is open at the entrance on the lower floor only, at the exit on the upper only
+            ring_in, ring_out = (world_to_cell(b, p) for p in (entrance[s] - 0.07 * ax, exit_[s] + 0.07 * ax))
+            assert b.cells[lo][tuple(ring_in)] & NAVIGABLE and b.cells[hi][tuple(ring_in)] & OCCUPIED
+            assert b.cells[hi][tuple(ring_out)] & NAVIGABLE and b.cells[lo][tuple(ring_out)] & OCCUPIED
+            # the stair joins the floors' heights
+            for pt, z in ((entrance[s], b.floor_z[lo]), (exit_[s], b.floor_z[hi])):
+                assert float(height_at(b, lo, *pt)) == pytest.approx(z, abs=1e-4)
+
+
+def test_variety(buildings):
+    two = [np.unique(b.stair_floors, axis=0).shape[0] < len(b.stair_on) for b in buildings]
+    down = [b.start_floor > 0 for b in buildings]
+    assert any(two) and any(down) and not all(down)
+    assert int(generate_building(0, n_floors=2).n_floors) == 2
+
+
+def test_z_follows_the_stair(buildings):
+    b = buildings[0]
+    entrance, exit_ = stair_ends(b)
+    s = 0
+    lo, hi = b.stair_floors[s]
+    ax = b.stair_axis[s]
+    step = jax.jit(step_pose)
+    floor, zs, floors = jnp.int32(lo), [], []
+    for t in np.linspace(-0.4, b.stair_length[s] + 0.4, 25):
+        x, y = entrance[s] + t * ax
+        pose, floor = step(b, floor, jnp.float32(x), jnp.float32(y), jnp.float32(0.0))
+        zs.append(float(pose[2]))
+        floors.append(int(floor))
+    assert zs[0] == b.floor_z[lo] and zs[-1] == b.floor_z[hi]
+    assert np.all(np.diff(zs) >= 0) and np.all(np.diff(floors) >= 0)
+    assert floors[0] == lo and floors[-1] == hi
+    mid = np.searchsorted(np.linspace(-0.4, b.stair_length[s] + 0.4, 25), b.stair_length[s] / 2)
+    assert floors[mid - 1] == lo and floors[mid + 1] == hi
+    # batched over buildings (padded)
+    batch = stack_buildings(buildings[:3])
+    z = jax.vmap(height_at, (0, None, 0, 0))(batch, 0, jnp.asarray(batch.stair_centre[:, 0, 0]),
+                                             jnp.asarray(batch.stair_centre[:, 0, 1]))
+    np.testing.assert_allclose(z, 1.5, atol=1e-4)
+
+
+@pytest.mark.parametrize("ext,up", [("glb", "auto"), ("obj", "z")])
+def test_mesh_round_trip(buildings, tmp_path, ext, up):
+    b = buildings[3]                                     # two stairs from floor 0 to 1
+    path = export_building(b, tmp_path / f"building.{ext}")
+    got = load_building_mesh(path, up=up, origin=b.origin, M=b.cells.shape[-1])
+    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.01)
+    for f in range(int(b.n_floors)):
+        src, imp = (b.cells[f] & OCCUPIED) > 0, (got.cells[f] & OCCUPIED) > 0
+        assert (src & imp).sum() / (src | imp).sum() > 0.9
+        src, imp = (b.cells[f] & OUTSIDE) > 0, (got.cells[f] & OUTSIDE) > 0
+        assert (src & imp).sum() / (src | imp).sum() > 0.9
+    assert len(got.stair_on) == len(b.stair_on)
+    for s in range(len(b.stair_on)):
+        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
+        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
+        np.testing.assert_allclose(got.stair_axis[k], b.stair_axis[s], atol=1e-3)
+        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
+        assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.06)
+
+
+def test_mesh_import_errors(buildings, tmp_path):
+    path = export_building(buildings[1], tmp_path / "b.glb")
+    with pytest.raises(FloorError, match="b.glb: up='z' contradicts"):
+        load_building_mesh(path, up="z")
+    mesh = trimesh.load(path, force="mesh")
+    for scale in (100.0, 0.01):
+        mesh.copy().apply_scale(scale).export(tmp_path / "scaled.ply")
+        with pytest.raises(FloorError, match="scaled.ply: .*expected metres"):
+            load_building_mesh(tmp_path / "scaled.ply")
+    trimesh.creation.box((4, 4, 4)).export(tmp_path / "cube.obj")
+    with pytest.raises(FloorError, match="cube.obj: up axis ambiguous"):
+        load_building_mesh(tmp_path / "cube.obj")
+    trimesh.creation.box((0.1, 6, 3)).export(tmp_path / "wall.obj")
+    with pytest.raises(FloorError, match="wall.obj: no floor found"):
+        load_building_mesh(tmp_path / "wall.obj", up="z")
+    (tmp_path / "broken.glb").write_bytes(b"not a mesh")
+    with pytest.raises(FloorError, match="broken.glb: cannot read"):
+        load_building_mesh(tmp_path / "broken.glb")
+
+
+def pose_at(b, f, xy, yaw):
+    return jnp.array([xy[0], xy[1], b.floor_z[f], yaw], jnp.float32)
+
+
+def test_depth_equals_native_ray_and_sees_the_stair(buildings):
+    b = buildings[0]
+    G = max(len(building_boxes(x)[3]) for x in buildings[:2]) + 5
+    (m, scene), (_, scene2) = mjx_scene(b, G), mjx_scene(buildings[1], G)
+    model = depth.scene_model(m)
+    entrance, _ = stair_ends(b)
+    lo = int(b.stair_floors[0, 0])
+    ax = b.stair_axis[0]
+    pose = pose_at(b, lo, entrance[0] - 0.5 * ax, np.arctan2(ax[1], ax[0]))
+    cam = jax.jit(lambda s, p: depth.depth_camera(model, s, p, height=12, width=16))
+    d, lab = cam(scene, pose)
+    assert np.all(lab[6:, 6:10] == LABEL_STAIR)         # the lower half ahead: the stair
+
+    data = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, data)
+    pos, rot = depth.camera_frame(pose)
+    rays = np.asarray(depth.pixel_rays(12, 16, depth.HFOV_DEG).reshape(-1, 3) @ rot.T, np.float64)
+    geom = np.zeros(1, np.int32)
+    for i in range(0, rays.shape[0], 7):
+        dist = mujoco.mj_ray(m, data, np.asarray(pos, np.float64), rays[i], None, 1, -1, geom)
+        want = dist if 0 <= dist <= depth.RANGE_M else np.inf
+        assert float(d.reshape(-1)[i]) == pytest.approx(want, rel=1e-4)
+        if np.isfinite(want):
+            assert lab.reshape(-1)[i] == scene.geom_label[geom[0]]
+    # a batch of two buildings: one vmapped call equals the single ones
+    both = jax.tree.map(lambda *x: jnp.stack(x), scene, scene2)
+    poses = jnp.stack([pose, pose_at(buildings[1], 0, cell_centre(buildings[1], buildings[1].starts[0]), 1.0)])
+    db, lb = jax.jit(jax.vmap(lambda s, p: depth.depth_camera(model, s, p, height=12, width=16)))(both, poses)
+    for k, (s, p) in enumerate(((scene, pose), (scene2, poses[1]))):
+        one = cam(s, p)
+        np.testing.assert_allclose(db[k], one[0], rtol=1e-6)
+        np.testing.assert_array_equal(lb[k], one[1])
+
+
+def random_frame(rng, H=6, W=8, M=48):
+    camera = np.array([1.2, 1.2, 0.88], np.float32) + rng.uniform(-0.1, 0.1, 3).astype(np.float32)
+    points = (camera + rng.uniform(-2.5, 2.5, (H, W, 3)) * [1, 1, 0.6]).astype(np.float32)
+    hit = rng.random((H, W)) < 0.8
+    labels = rng.integers(0, 4, (H, W)).astype(np.int32)
+    belief = rng.choice(np.array([0, 1, 3, 5], np.uint8), (M, M), p=[0.7, 0.1, 0.1, 0.1])
+    stair = rng.random((M, M)) < 0.05
+    return belief, stair, camera, points, hit, labels
+
+
+def test_semantic_map_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    kw = dict(floor_z=0.1, origin=(0.0, -0.05), resolution=0.05, max_dist=2.0)
+    update = jax.jit(lambda *a: semantic_map.update_floor_map(*a, **kw))
+    for _ in range(4):
+        frame = random_frame(rng)
+        got = update(*frame)
+        want = semantic_map.numpy_update_floor_map(*frame, **kw)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+    d = rng.uniform(0.2, 6.0, (6, 8)).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] = np.inf
+    pose = np.array([1.0, -2.0, 3.0, 0.7], np.float32)
+    pts, hit = semantic_map.depth_to_points(jnp.asarray(d), jnp.asarray(pose))
+    pts_np, hit_np = semantic_map.numpy_depth_to_points(d, pose)
+    np.testing.assert_allclose(pts, pts_np, atol=1e-5)
+    np.testing.assert_array_equal(hit, hit_np)
+
+
+def test_nothing_behind_a_wall_is_explored():
+    M = 96
+    occ = np.zeros((M, M), bool)
+    occ[8:88, 8:10] = occ[8:88, 86:88] = occ[8:10, 8:88] = occ[86:88, 8:88] = True
+    occ[8:88, 50:53] = True                              # a wall across the room at x = 2.5 m
+    cells = np.where(occ, OCCUPIED, 0).astype(np.uint8)
+    cells[:, :8] = cells[:, 88:] = cells[:8] = cells[88:] = OUTSIDE
+    b = make_building(cells[None], [0.0])
+    m, scene = mjx_scene(b)
+    model = depth.scene_model(m)
+    belief, stair = jnp.zeros((M, M), jnp.uint8), jnp.zeros((M, M), bool)
+    for yaw in np.linspace(-0.6, 0.6, 4):
+        pose = jnp.array([1.6, 2.4, 0.0, yaw], jnp.float32)
+        d, lab = depth.depth_camera(model, scene, pose, height=32, width=40)
+        pts, hit = semantic_map.depth_to_points(d, pose)
+        belief, stair = semantic_map.update_floor_map(
+            belief, stair, depth.camera_frame(pose)[0], pts, hit, lab, floor_z=0.0,
+            origin=b.origin, resolution=0.05)
+    belief = np.asarray(belief)
+    assert not np.any(belief[:, 53:] & EXPLORED)        # behind the wall
+    assert np.all(occ[(belief & OBSTACLE) > 0])          # obstacles only on walls
+    assert np.all(belief[40:56, 50] & OBSTACLE)          # the wall's face ahead
+    assert (belief[10:86, 10:50] & EXPLORED).mean() > 0.3 and not np.any(stair)
