@@ -6,7 +6,7 @@
 Each timed call is one ``jit(vmap(depth_camera))`` over B buildings (padded to one geom count,
 one shared mjx Model) at B random navigable poses; compile time is excluded and printed. The
 buildings are generated once (``--preset``, 2-4 floors); the geom count is the batch's largest.
-Rows go to BENCHMARKS.md (``envs.benchmark.append_rows``). JAX's GPU memory preallocation is left
+A batch that fails (out of memory) is reported and skipped. Rows go to BENCHMARKS.md (``envs.benchmark.append_rows``). JAX's GPU memory preallocation is left
 at its default.
 """
 import argparse
@@ -75,7 +75,11 @@ def main(argv=None):
     for size in a.sizes.split(","):
         H, W = (int(v) for v in size.split("x"))
         for B in (int(v) for v in a.batches.split(",")):
-            fps, comp = bench(model, stacked, poses, B, H, W, a.calls)
+            try:
+                fps, comp = bench(model, stacked, poses, B, H, W, a.calls)
+            except Exception as e:  # XlaRuntimeError RESOURCE_EXHAUSTED: report, go on
+                print(f"{size:>9} {B:>6}  failed: {str(e).splitlines()[0][:100]}")
+                continue
             print(f"{size:>9} {B:>6} {fps:>11,.1f} {fps * H * W / 1e6:>9.2f} {comp:>10.1f}")
             cfg = f"{H}x{W} rays, {G} boxes ({a.preset}), hfov {HFOV_DEG:g}, range {RANGE_M:g} m"
             rows.append((date, sha, mach, "depth camera (mjx.ray)", cfg, B, f"{fps:,.1f} frames/s"))
