@@ -1,0 +1,459 @@
+"""The floor-stair topology G = (V, E), its finite state machine and the policy switcher
+(paper V-C, Algorithms 1 and 2), in pure JAX with fixed shapes.
+
+One implementation serves simulation (``jax.vmap`` over buildings) and a robot (called unbatched):
+
+  fst = FloorStairTopology(TopologyConfig(...))
+  topo = fst.init()
+  topo = fst.update(topo, pose, belief, stair_obs, coverage_ratio)   # every frame
+  goal, stop = fst.choose_goal(topo, explorer_goal)                  # every decision
+
+Units and frames. Maps are the M x M global grid (cells of ``cell_size`` m, indexed [row, col]),
+one x-y frame shared by every floor. A pose is (row, col, z, yaw): row and col in cells (as the 2D
+world's pose), z the height of the agent's base in metres (z up), yaw in radians (carried only).
+Goals are global (row, col) in cells; ``local_action`` turns one into the 2D world's local (x, y).
+Time is counted in ``update`` calls (frames; 25 per decision in the world).
+
+Beyond the paper (robustness): a floor change must persist ``floor_confirm`` frames and a new floor
+lies ``floor_gap_m`` from every known one (a jumping z makes no phantom floors); a stair that is
+not approached for ``stall_frames`` frames, or whose climb changes no floor, counts a failed
+attempt and after ``max_fails`` is unreachable; a floor with nothing left but traversed stairs
+routes through them to the nearest floor with work left; GoingToStair with no stair to go to is
+AllExplored; a non-finite pose leaves the topology as it was (``pose_ok`` False).
+"""
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs import frontier
+from envs.pytree import pytree_dataclass, replace
+from envs.sensor import EXPLORED
+
+# S_t, the FSM's states (Algorithm 2)
+EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, ALL_EXPLORED = 0, 1, 2, 3
+STATES = ("ExploringFloor", "GoingToStair", "OnStair", "AllExplored")
+
+
+@dataclasses.dataclass(frozen=True)
+class TopologyConfig:
+    """Sizes (static) and thresholds; lengths in cells unless the name says metres."""
+    F: int = 4                      # floor nodes at most
+    S: int = 8                      # stair edges at most
+    M: int = 480                    # global map size M (cells); paper: 480
+    cell_size: float = 0.05         # m per cell; paper: 0.05
+    floor_tol_m: float = 0.5        # |z - floor height| below this: on that floor
+    floor_gap_m: float = 2.0        # a new floor is at least this far from every known floor
+    floor_confirm: int = 3          # frames a floor change must persist
+    success_coverage: float = 0.95  # f_done: explored ratio > 95% (simulation); paper: 95%
+    t_thre: int = 250               # f_done: frames with no new explored cell (T_thre)
+    floor_budget: int = 2000        # f_done: ExploringFloor frames on one floor (time budget)
+    min_stair_cells: int = 40       # stair components smaller than this are detector noise (0.1 m^2)
+    match_margin: float = 10.0      # a component this close to an edge's rectangle is that stair
+    on_stair_margin: float = 4.0    # e_on_stair: pose within a stair rectangle grown by this
+    beyond_stair: float = 20.0      # OnStair goal: this far past the far short side
+    stall_frames: int = 250         # GoingToStair frames without getting closer: a failed attempt
+    progress_cells: float = 4.0     # "closer" means by at least this much
+    on_stair_frames: int = 400      # OnStair frames before giving up (Cond 3 forced)
+    arrive_frames: int = 50         # frames after leaving a stair to identify the floor, else a failed attempt
+    max_fails: int = 2              # failed attempts before a stair is unreachable
+
+    def __post_init__(self):
+        checks = [
+            (self.F >= 1 and self.S >= 1 and self.M >= 8, "need F >= 1, S >= 1, M >= 8", "F"),
+            (0 < self.floor_tol_m < self.floor_gap_m, "need 0 < floor_tol_m < floor_gap_m", "floor_tol_m"),
+            (0 < self.success_coverage <= 1, "must be in (0, 1]", "success_coverage"),
+            (self.floor_confirm >= 1, "must be >= 1", "floor_confirm"),
+            (self.max_fails >= 1, "must be >= 1", "max_fails"),
+            (self.cell_size > 0 and math.isfinite(self.cell_size), "must be a positive number", "cell_size"),
+        ]
+        for ok, msg, key in checks:
+            if not ok:
+                raise ValueError(f"TopologyConfig.{key}: {msg} (got {getattr(self, key)!r})")
+
+
+@pytree_dataclass
+class Topology:
+    # V: a node v_i per floor
+    seen: jnp.ndarray             # bool [F] v_i exists
+    z: jnp.ndarray                # float32 [F] floor height (m)
+    belief: jnp.ndarray           # uint8 [F, M, M] EXPLORED | OBSTACLE | VISITED (envs.sensor)
+    stair_map: jnp.ndarray        # bool [F, M, M] l_t: stair cells seen on the floor
+    stair_cells: jnp.ndarray      # int32 [F] stair map cells when its edges were last refreshed
+    explored_cells: jnp.ndarray   # int32 [F]
+    last_gain_frame: jnp.ndarray  # int32 [F] frame of the last new explored cell
+    frames_on_floor: jnp.ndarray  # int32 [F] ExploringFloor frames spent there
+    done: jnp.ndarray             # bool [F] f_done was reached there (sticky)
+    # E: an edge e_k per stair, its rectangle fitted on floor_a's stair map
+    valid: jnp.ndarray            # bool [S]
+    floor_a: jnp.ndarray          # int32 [S] floor it was seen from (-1: no edge)
+    floor_b: jnp.ndarray          # int32 [S] floor it led to (-1 until traversed)
+    centre: jnp.ndarray           # float32 [S, 2] c_k (row, col)
+    axis: jnp.ndarray             # float32 [S, 2] unit vector along the run (the long side)
+    half_len: jnp.ndarray         # float32 [S] half the long side
+    half_wid: jnp.ndarray         # float32 [S] half the short side (entrance / exit)
+    cells: jnp.ndarray            # int32 [S] cells of the component the rectangle was fitted to
+    entrance: jnp.ndarray         # float32 [S] entrance side along axis (+1 / -1), set on entering
+    visited: jnp.ndarray          # bool [S]
+    fails: jnp.ndarray            # int32 [S] failed attempts
+    unreachable: jnp.ndarray      # bool [S] fails >= max_fails
+    # the FSM
+    state: jnp.ndarray            # int32 S_t
+    floor: jnp.ndarray            # int32 current floor (-1 before the first frame)
+    target: jnp.ndarray           # int32 k*, the stair GoingToStair heads for (-1: none)
+    stair: jnp.ndarray            # int32 the stair of OnStair (-1: none)
+    frames_in_state: jnp.ndarray  # int32
+    frame: jnp.ndarray            # int32 update calls so far
+    pose: jnp.ndarray             # float32 [4] the last finite pose
+    floor_votes: jnp.ndarray      # int32 consecutive frames whose z says another floor
+    arriving: jnp.ndarray         # int32 stair left by Cond 3, until the floor is identified (-1: none)
+    arrive_frame: jnp.ndarray     # int32 frame of that Cond 3
+    best_dist: jnp.ndarray        # float32 closest approach to k* so far (cells)
+    stall: jnp.ndarray            # int32 frames without getting closer to k*
+    pose_ok: jnp.ndarray          # bool the last pose was finite
+    overflow: jnp.ndarray         # bool a floor or a stair did not fit F or S
+
+
+class Rect(NamedTuple):
+    centre: jnp.ndarray    # [..., 2] c_k (row, col), cell centres at +0.5
+    axis: jnp.ndarray      # [..., 2] unit, along the long side
+    half_len: jnp.ndarray  # [...]
+    half_wid: jnp.ndarray  # [...]
+    cells: jnp.ndarray     # [...] int32
+
+
+# --- stair instances on a floor's stair map -----------------------------------------------------
+def rectangle_from_moments(n, centre, a, b, d):
+    """The rectangle with a component's first and second moments (a, b, d: the covariance
+    [[a, b], [b, d]] of its cell centres): c_k, the principal axis (the long side: the run), and
+    half extents sqrt(3 lambda + 1/4), exact for a rasterised axis-aligned rectangle."""
+    theta = 0.5 * jnp.arctan2(2 * b, a - d)            # the major eigenvector's angle from +row
+    axis = jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1)
+    mean, dev = (a + d) / 2, jnp.sqrt(((a - d) / 2) ** 2 + b ** 2)
+    half = lambda lam: jnp.sqrt(3 * jnp.maximum(lam, 0.0) + 0.25)
+    return Rect(centre, axis, half(mean + dev), half(mean - dev), n.astype(jnp.int32))
+
+
+def fit_rectangle(mask):
+    """The rectangle of stair component(s) ``mask`` bool [..., h, w]: c_k is the paper's mean of its
+    cells (cell centres at +0.5), the axes those of its 2x2 covariance."""
+    h, w = mask.shape[-2:]
+    m = mask.astype(jnp.float32)
+    r = jnp.arange(h, dtype=jnp.float32) + 0.5
+    c = jnp.arange(w, dtype=jnp.float32) + 0.5
+    n = jnp.sum(m, (-2, -1))
+    nn = jnp.maximum(n, 1.0)
+    cr = jnp.sum(jnp.sum(m, -1) * r, -1) / nn                 # from the marginals
+    cc = jnp.sum(jnp.sum(m, -2) * c, -1) / nn
+    dr = r[:, None] - cr[..., None, None]
+    dc = c[None, :] - cc[..., None, None]
+    mom = lambda x: jnp.sum(m * x, (-2, -1)) / nn
+    return rectangle_from_moments(n, jnp.stack([cr, cc], -1), mom(dr * dr), mom(dr * dc), mom(dc * dc))
+
+
+def stair_instances(stair_map, K, min_cells):
+    """The 8-connected components of a stair map with at least ``min_cells`` cells, as rectangles:
+    the first K in raster order of their first cell (``cells`` 0: none)."""
+    lab = frontier.frontier_clusters(stair_map)                  # labelled by their first cell
+    n = lab.size
+    size = jax.ops.segment_sum(jnp.ones(n, jnp.int32), jnp.where(lab >= 0, lab, n).reshape(-1), n + 1)[:n]
+    rep = jnp.nonzero(size >= max(min_cells, 1), size=K, fill_value=n)[0]
+    return fit_rectangle(lab[None] == rep[:, None, None])
+
+
+def inside_rectangle(p, rect, margin):
+    """Whether point p (row, col) lies in the rectangle(s) grown by ``margin``."""
+    d = p - rect.centre
+    along = d[..., 0] * rect.axis[..., 0] + d[..., 1] * rect.axis[..., 1]
+    across = -d[..., 0] * rect.axis[..., 1] + d[..., 1] * rect.axis[..., 0]
+    return (jnp.abs(along) <= rect.half_len + margin) & (jnp.abs(across) <= rect.half_wid + margin)
+
+
+def on_stair_goal(rect, entrance, beyond):
+    """OnStair's goal: along the perpendicular bisector of the short sides (the centre line), past
+    the far short side, on the side away from the entrance (``entrance`` = +1 / -1 along axis)."""
+    return rect.centre - entrance * rect.axis * (rect.half_len + beyond)
+
+
+def edge_rects(topo):
+    """The stair edges' rectangles as a Rect of [S] arrays."""
+    return Rect(topo.centre, topo.axis, topo.half_len, topo.half_wid, topo.cells)
+
+
+# --- the graph's bookkeeping -------------------------------------------------------------------
+def pending_floors(topo):
+    """Floors with work left: seen and not done, or holding a stair seen there and not resolved
+    (visited or unreachable)."""
+    F = topo.seen.shape[0]
+    open_ = topo.valid & ~topo.visited & ~topo.unreachable
+    here = topo.floor_a[None, :] == jnp.arange(F)[:, None]              # [F, S]
+    return topo.seen & (~topo.done | jnp.any(here & open_[None], axis=1))
+
+
+def g_all_visited(topo):
+    """g_all_visited: every floor explored and every stair visited (or unreachable)."""
+    return ~jnp.any(pending_floors(topo))
+
+
+def hops_to_pending(topo):
+    """Traversed stairs from each floor to the nearest pending floor (inf: none reachable)."""
+    F = topo.seen.shape[0]
+    trav = topo.valid & topo.visited & ~topo.unreachable & (topo.floor_b >= 0)
+    fa, fb = jnp.maximum(topo.floor_a, 0), jnp.maximum(topo.floor_b, 0)
+    at_a = fa[None, :] == jnp.arange(F)[:, None]                        # [F, S]
+    at_b = fb[None, :] == jnp.arange(F)[:, None]
+    hops = jnp.where(pending_floors(topo), 0.0, jnp.inf)
+    for _ in range(F - 1):                                              # Bellman-Ford, F tiny
+        up = jnp.where(trav, hops[fb] + 1, jnp.inf)                     # from floor_a through e
+        down = jnp.where(trav, hops[fa] + 1, jnp.inf)
+        hops = jnp.minimum(hops, jnp.min(jnp.where(at_a, up[None], jnp.inf), axis=1))
+        hops = jnp.minimum(hops, jnp.min(jnp.where(at_b, down[None], jnp.inf), axis=1))
+    return hops
+
+
+def choose_stair(topo, rc):
+    """k*: the stair GoingToStair heads for from the current floor (-1: none).
+
+    First the stairs seen on this floor and not resolved, fewer failed attempts first, then the
+    nearest c_k to the agent (the paper's k*); if there is none, a traversed stair towards the
+    floor with work left that is fewest stairs away (then fewer fails, then nearest).
+    """
+    f = topo.floor
+    open_ = topo.valid & ~topo.visited & ~topo.unreachable & (topo.floor_a == f)
+    trav = topo.valid & topo.visited & ~topo.unreachable & (topo.floor_b >= 0) \
+        & ((topo.floor_a == f) | (topo.floor_b == f))
+    other = jnp.where(topo.floor_a == f, topo.floor_b, topo.floor_a)
+    via = jnp.where(trav, hops_to_pending(topo)[jnp.maximum(other, 0)], jnp.inf)
+    big = jnp.int32(2 ** 30)
+    route = 1000 * (1 + jnp.minimum(via, 1e6)).astype(jnp.int32) + topo.fails
+    prio = jnp.where(open_, topo.fails, jnp.where(trav & jnp.isfinite(via), route, big))
+    dist = jnp.linalg.norm(topo.centre - rc, axis=-1)
+    pick = (prio < big) & (prio == jnp.min(prio))
+    k = jnp.argmin(jnp.where(pick, dist, jnp.inf)).astype(jnp.int32)
+    return jnp.where(jnp.any(pick), k, -1)
+
+
+# --- helpers for the 2D world's local actions ----------------------------------------------------
+def local_action(goal, pose, L):
+    """The 2D world's action (x, y) = (col, row) in the local L x L map around ``pose`` for a
+    global goal (row, col) (the world clips it to the local map)."""
+    g = goal - (jnp.floor(pose[:2]) - L // 2)
+    return jnp.stack([g[1], g[0]])
+
+
+def global_goal(action, pose, L):
+    """The global goal (row, col) of a local action (x, y): the inverse of ``local_action``."""
+    return jnp.floor(pose[:2]) - L // 2 + jnp.stack([action[1], action[0]])
+
+
+# --- Algorithms 1 and 2 --------------------------------------------------------------------------
+class FloorStairTopology:
+    def __init__(self, config=TopologyConfig()):
+        self.config = config
+
+    def init(self):
+        c = self.config
+        F, S, M = c.F, c.S, c.M
+        i32 = lambda v, n=(): jnp.full(n, v, jnp.int32)
+        return Topology(
+            seen=jnp.zeros(F, bool), z=jnp.zeros(F, jnp.float32),
+            belief=jnp.zeros((F, M, M), jnp.uint8), stair_map=jnp.zeros((F, M, M), bool),
+            stair_cells=i32(0, F),
+            explored_cells=i32(0, F), last_gain_frame=i32(0, F), frames_on_floor=i32(0, F),
+            done=jnp.zeros(F, bool),
+            valid=jnp.zeros(S, bool), floor_a=i32(-1, S), floor_b=i32(-1, S),
+            centre=jnp.zeros((S, 2), jnp.float32), axis=jnp.tile(jnp.array([1.0, 0.0]), (S, 1)),
+            half_len=jnp.zeros(S, jnp.float32), half_wid=jnp.zeros(S, jnp.float32),
+            cells=i32(0, S), entrance=jnp.ones(S, jnp.float32), visited=jnp.zeros(S, bool),
+            fails=i32(0, S), unreachable=jnp.zeros(S, bool),
+            state=i32(EXPLORING_FLOOR), floor=i32(-1), target=i32(-1), stair=i32(-1),
+            frames_in_state=i32(0), frame=i32(0), pose=jnp.zeros(4, jnp.float32),
+            floor_votes=i32(0), arriving=i32(-1), arrive_frame=i32(0),
+            best_dist=jnp.float32(jnp.inf), stall=i32(0),
+            pose_ok=jnp.bool_(True), overflow=jnp.bool_(False))
+
+    def update(self, topo, pose, belief, stair_obs, coverage_ratio=-1.0):
+        """One frame of Algorithm 1 (lines 4-18) with Algorithm 2's transition.
+
+        ``pose`` (row, col, z, yaw); ``belief`` uint8 [M, M] and ``stair_obs`` bool [M, M] (l_t's
+        new cells) of the floor the agent is on, as a whole map or only this frame's cells: they
+        are OR-ed into the current node while z is within floor_tol_m of its height (not on a
+        stair), and the node's map, ``topo.belief[topo.floor]``, is the one to explore;
+        ``coverage_ratio`` that floor's explored ratio where the explorable area is known
+        (simulation), else negative. Returns the new topology.
+        """
+        pose = jnp.asarray(pose, jnp.float32)
+        ok = jnp.all(jnp.isfinite(pose))
+        new = self._step(topo, jnp.where(ok, pose, topo.pose), jnp.asarray(belief, jnp.uint8),
+                         jnp.asarray(stair_obs, bool), jnp.asarray(coverage_ratio, jnp.float32))
+        held = replace(topo, frame=topo.frame + 1, pose_ok=jnp.bool_(False))
+        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, held)
+
+    def choose_goal(self, topo, explorer_goal):
+        """The policy switcher: (goal (row, col) in cells, stop). ExploringFloor: the 2D explorer's
+        goal (any explorer, given as a global goal); GoingToStair: c_{k*}; OnStair: the far end of
+        the centre line; AllExplored: stop where the agent is."""
+        k, s = jnp.maximum(topo.target, 0), jnp.maximum(topo.stair, 0)
+        rects = edge_rects(topo)
+        here = topo.pose[:2]
+        to_stair = jnp.where(topo.target >= 0, topo.centre[k], here)
+        climb = on_stair_goal(jax.tree.map(lambda a: a[s], rects), topo.entrance[s],
+                              self.config.beyond_stair)
+        goal = jnp.select([topo.state == EXPLORING_FLOOR, topo.state == GOING_TO_STAIR,
+                           topo.state == ON_STAIR],
+                          [jnp.asarray(explorer_goal, jnp.float32), to_stair, climb], here)
+        return goal, topo.state == ALL_EXPLORED
+
+    # --- the pieces of one frame ---
+    def _step(self, topo, pose, belief, stair_obs, coverage):
+        state0 = topo.state
+        topo = self._identify_floor(topo, pose[2])
+        on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
+        topo = self._map(topo, belief, stair_obs, on_floor)
+        topo = self._grow_edges(topo, on_floor)
+        topo = self._transition(topo, pose[:2], coverage)
+        return replace(topo, frame=topo.frame + 1, pose=pose, pose_ok=jnp.bool_(True),
+                       frames_in_state=jnp.where(topo.state == state0, topo.frames_in_state + 1, 0))
+
+    def _identify_floor(self, topo, z):
+        """Algorithm 1 lines 7-10: the floor is the known height nearest z within floor_tol_m, else a
+        new node; a change persists floor_confirm frames, and only in ExploringFloor / GoingToStair.
+        Arriving through a stair stores it: floor_b, visited."""
+        c = self.config
+        t = topo.frame
+        first = topo.floor < 0                                  # line 1: the agent starts here
+        topo = replace(topo, seen=topo.seen.at[0].set(topo.seen[0] | first),
+                       z=topo.z.at[0].set(jnp.where(first, z, topo.z[0])),
+                       last_gain_frame=topo.last_gain_frame.at[0].set(
+                           jnp.where(first, t, topo.last_gain_frame[0])),
+                       floor=jnp.where(first, 0, topo.floor))
+        dz = jnp.where(topo.seen, jnp.abs(topo.z - z), jnp.inf)
+        near = jnp.argmin(dz).astype(jnp.int32)
+        known = dz[near] <= c.floor_tol_m
+        elsewhere = (known & (near != topo.floor)) | (dz[near] >= c.floor_gap_m)
+        may = (topo.state == EXPLORING_FLOOR) | (topo.state == GOING_TO_STAIR)
+        votes = jnp.where(may & elsewhere, topo.floor_votes + 1, 0)
+        free = ~topo.seen
+        fits = known | jnp.any(free)
+        switch = (votes >= c.floor_confirm) & fits
+        dest = jnp.where(known, near, jnp.argmax(free).astype(jnp.int32))
+        add = switch & ~known
+        k = jnp.maximum(topo.arriving, 0)
+        used = switch & (topo.arriving >= 0)
+        return replace(
+            topo,
+            seen=topo.seen.at[dest].set(topo.seen[dest] | add),
+            z=topo.z.at[dest].set(jnp.where(add, z, topo.z[dest])),
+            last_gain_frame=topo.last_gain_frame.at[dest].set(
+                jnp.where(switch, t, topo.last_gain_frame[dest])),
+            floor=jnp.where(switch, dest, topo.floor),
+            floor_b=topo.floor_b.at[k].set(jnp.where(used & (topo.floor_b[k] < 0), dest, topo.floor_b[k])),
+            visited=topo.visited.at[k].set(topo.visited[k] | used),
+            arriving=jnp.where(switch, -1, topo.arriving),
+            state=jnp.where(switch, EXPLORING_FLOOR, topo.state),
+            floor_votes=jnp.where(switch, 0, votes),
+            overflow=topo.overflow | ((votes >= c.floor_confirm) & ~fits))
+
+    def _map(self, topo, belief, stair_obs, on_floor):
+        """Merge the frame's maps into the current node (only when z is at its height)."""
+        f = topo.floor
+        here = (jnp.arange(topo.belief.shape[0]) == f)[:, None, None] & on_floor
+        belief = jnp.where(here, topo.belief | belief, topo.belief)   # a select, not a scatter:
+        stair_map = topo.stair_map | (here & stair_obs)              # fast under vmap
+        n = jnp.sum((belief[f] & EXPLORED) > 0, dtype=jnp.int32)
+        gained = n > topo.explored_cells[f]
+        return replace(topo, belief=belief, stair_map=stair_map,
+                       explored_cells=topo.explored_cells.at[f].set(n),
+                       last_gain_frame=topo.last_gain_frame.at[f].set(
+                           jnp.where(gained, topo.frame, topo.last_gain_frame[f])))
+
+    def _grow_edges(self, topo, on_floor):
+        """Algorithm 1 lines 11-13, when the floor's stair map has grown: each stair component of l_t
+        is matched to an edge seen from this floor (its centre in the other's rectangle, grown by
+        match_margin) or to a traversed edge leading here (its centre inside that rectangle), else
+        it is a new edge. The rectangle is refitted when the stair shows more cells from floor_a.
+        Edges are never removed."""
+        c = self.config
+        f = topo.floor
+        cells = jnp.sum(topo.stair_map[f], dtype=jnp.int32)
+        may = on_floor & ((topo.state == EXPLORING_FLOOR) | (topo.state == GOING_TO_STAIR)) \
+            & (cells != topo.stair_cells[f])
+
+        def grow(topo):
+            inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells)
+
+            def body(k, e):
+                rect, valid, fa, fb, overflow = e
+                r = jax.tree.map(lambda a: a[k], inst)
+                ok = r.cells >= c.min_stair_cells
+                same = valid & (fa == f) & (inside_rectangle(r.centre, rect, c.match_margin)
+                                            | inside_rectangle(rect.centre, r, c.match_margin))
+                cross = valid & (fb == f) & inside_rectangle(r.centre, rect, 0.0)
+                match = same | cross
+                m = jnp.argmax(match)
+                refit = ok & jnp.any(match) & (fa[m] == f) & (r.cells > rect.cells[m])
+                free = ~valid
+                add = ok & ~jnp.any(match) & jnp.any(free)
+                i = jnp.where(add, jnp.argmax(free), m)
+                write = add | refit
+                rect = jax.tree.map(lambda a, v: a.at[i].set(jnp.where(write, v, a[i])), rect, r)
+                return (rect, valid.at[i].set(valid[i] | add), fa.at[i].set(jnp.where(add, f, fa[i])),
+                        fb.at[i].set(jnp.where(add, -1, fb[i])),
+                        overflow | (ok & ~jnp.any(match) & ~jnp.any(free)))
+
+            rect, valid, fa, fb, overflow = jax.lax.fori_loop(
+                0, c.S, body, (edge_rects(topo), topo.valid, topo.floor_a, topo.floor_b, topo.overflow))
+            return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
+                           half_wid=rect.half_wid, cells=rect.cells, valid=valid, floor_a=fa,
+                           floor_b=fb, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells))
+
+        return jax.lax.cond(may, grow, lambda t: t, topo)
+
+    def _transition(self, topo, rc, coverage):
+        """Algorithm 2 (Cond 1-4) with f_done, g_all_visited and e_on_stair, plus the failed-attempt
+        bookkeeping of stairs."""
+        c = self.config
+        f, s, t = topo.floor, topo.state, topo.frame
+        exploring, going, on = s == EXPLORING_FLOOR, s == GOING_TO_STAIR, s == ON_STAIR
+        # f_done: explored ratio > 95% (simulation), no new area for T_thre frames, or the time
+        # budget; held off while the floor after a stair is not yet identified
+        f_done = (topo.arriving < 0) & (
+            topo.done[f] | ((coverage >= 0) & (coverage > c.success_coverage))
+            | (t - topo.last_gain_frame[f] >= c.t_thre) | (topo.frames_on_floor[f] >= c.floor_budget))
+        topo = replace(topo, done=topo.done.at[f].set(topo.done[f] | (exploring & f_done)),
+                       frames_on_floor=topo.frames_on_floor.at[f].add(exploring.astype(jnp.int32)))
+        all_visited = g_all_visited(topo)
+        k_star = choose_stair(topo, rc)
+        rects = edge_rects(topo)
+        at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
+        e_on_stair = jnp.where(on, (topo.stair >= 0) & inside_rectangle(rc, at(topo.stair), c.on_stair_margin),
+                               (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin))
+        cond1 = exploring & f_done & ~all_visited
+        cond4 = exploring & f_done & all_visited
+        cond2 = going & e_on_stair
+        stranded = going & ~cond2 & (k_star < 0)                 # nothing reachable is left
+        cond3 = on & (~e_on_stair | (topo.frames_in_state + 1 >= c.on_stair_frames))
+        state = jnp.select([cond4 | stranded, cond1, cond2, cond3],
+                           [ALL_EXPLORED, GOING_TO_STAIR, ON_STAIR, EXPLORING_FLOOR], s).astype(jnp.int32)
+        # no progress towards k* for stall_frames: a failed attempt
+        k = jnp.maximum(k_star, 0)
+        d = jnp.linalg.norm(rc - topo.centre[k])
+        reset = ~going | (k_star != topo.target) | (d < topo.best_dist - c.progress_cells)
+        stall = jnp.where(reset, 0, topo.stall + 1)
+        fail_go = going & ~cond2 & (k_star >= 0) & (stall >= c.stall_frames)
+        # a climb after which no other floor was identified: a failed attempt
+        a = jnp.maximum(topo.arriving, 0)
+        fail_climb = (topo.arriving >= 0) & (t - topo.arrive_frame >= c.arrive_frames)
+        fails = topo.fails.at[k].add(fail_go.astype(jnp.int32)).at[a].add(fail_climb.astype(jnp.int32))
+        side = jnp.where(jnp.dot(rc - topo.centre[k], topo.axis[k]) >= 0, 1.0, -1.0)
+        return replace(
+            topo, state=state, target=k_star,
+            stair=jnp.where(cond2, k_star, jnp.where(cond3, -1, topo.stair)),
+            entrance=topo.entrance.at[k].set(jnp.where(cond2, side, topo.entrance[k])),
+            arriving=jnp.where(cond3, topo.stair, jnp.where(fail_climb, -1, topo.arriving)),
+            arrive_frame=jnp.where(cond3, t, topo.arrive_frame),
+            best_dist=jnp.where(reset | fail_go, d, topo.best_dist),
+            stall=jnp.where(fail_go, 0, stall),
+            fails=fails, unreachable=fails >= c.max_fails)

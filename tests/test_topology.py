@@ -1,0 +1,419 @@
+"""The floor-stair topology (lite_jax/topology.py): kernels against numpy references, Algorithm 2's
+transitions on scripted sequences, the switcher's goals, and the cases that must not break it."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from envs.pytree import replace
+from envs.sensor import EXPLORED
+from lite_jax import topology as T
+
+EF, GTS, OS, AE = T.EXPLORING_FLOOR, T.GOING_TO_STAIR, T.ON_STAIR, T.ALL_EXPLORED
+M = 64
+CFG = T.TopologyConfig(M=M, t_thre=8, floor_budget=200, stall_frames=6, arrive_frames=8,
+                       on_stair_frames=40, min_stair_cells=10, match_margin=4.0,
+                       on_stair_margin=1.0, beyond_stair=5.0, progress_cells=1.0)
+FST = T.FloorStairTopology(CFG)
+UPDATE = jax.jit(FST.update)
+GOAL = jax.jit(FST.choose_goal)
+
+
+# --- numpy references ----------------------------------------------------------------------------
+def fit_rectangle_np(mask):
+    r, c = np.nonzero(mask)
+    p = np.stack([r + 0.5, c + 0.5], 1)
+    centre = p.mean(0)
+    d = p - centre
+    lam, v = np.linalg.eigh(d.T @ d / len(p))
+    return centre, v[:, 1], np.sqrt(3 * lam[1] + 0.25), np.sqrt(3 * lam[0] + 0.25)
+
+
+def stair_instances_np(stair_map, K, min_cells):
+    lab, n = ndimage.label(stair_map, structure=np.ones((3, 3)))   # labels in raster order
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+    big = [i for i in range(n) if sizes[i] >= min_cells][:K]
+    return [(sizes[i],) + fit_rectangle_np(lab == i + 1) for i in big]
+
+
+def choose_stair_np(t, rc):
+    """k* by the rule's words: open stairs of this floor (fewest fails, then nearest), else a
+    traversed stair towards the nearest floor with work left (breadth-first over floors)."""
+    F, S = len(t.seen), len(t.valid)
+    open_ = [t.valid[e] and not t.visited[e] and not t.unreachable[e] for e in range(S)]
+    pending = [t.seen[f] and (not t.done[f] or any(open_[e] and t.floor_a[e] == f for e in range(S)))
+               for f in range(F)]
+    trav = [t.valid[e] and t.visited[e] and not t.unreachable[e] and t.floor_b[e] >= 0 for e in range(S)]
+    hops = [0 if pending[f] else np.inf for f in range(F)]
+    for _ in range(F):
+        for e in range(S):
+            if trav[e]:
+                a, b = t.floor_a[e], t.floor_b[e]
+                hops[a] = min(hops[a], hops[b] + 1)
+                hops[b] = min(hops[b], hops[a] + 1)
+    f, cands = t.floor, []
+    for e in range(S):
+        d = np.hypot(*(np.asarray(t.centre[e], np.float64) - rc))
+        if open_[e] and t.floor_a[e] == f:
+            cands.append(((0, t.fails[e]), d, e))
+        elif trav[e] and f in (t.floor_a[e], t.floor_b[e]):
+            other = t.floor_b[e] if t.floor_a[e] == f else t.floor_a[e]
+            if np.isfinite(hops[other]):
+                cands.append(((1, hops[other], t.fails[e]), d, e))
+    return min(cands)[2] if cands else -1
+
+
+def rotated_rect_mask(rng):
+    cen = rng.uniform(20, 44, 2)
+    th = rng.uniform(-np.pi, np.pi)
+    hl, hw = rng.uniform(6, 14), rng.uniform(2, 4)
+    r, c = np.mgrid[:M, :M] + 0.5
+    d = np.stack([r - cen[0], c - cen[1]], -1)
+    ax = np.array([np.cos(th), np.sin(th)])
+    return (np.abs(d @ ax) <= hl) & (np.abs(d @ np.array([-ax[1], ax[0]])) <= hw)
+
+
+# --- kernels against references ------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(4))
+def test_fit_rectangle_matches_numpy(seed):
+    rng = np.random.default_rng(seed)
+    fit = jax.jit(T.fit_rectangle)
+    for _ in range(5):
+        m = rotated_rect_mask(rng)
+        m &= rng.random(m.shape) > 0.1                    # detector holes
+        got = fit(jnp.asarray(m))
+        cen, ax, hl, hw = fit_rectangle_np(m)
+        np.testing.assert_allclose(got.centre, cen, atol=1e-3)
+        assert abs(float(np.dot(got.axis, ax))) > 1 - 1e-5
+        np.testing.assert_allclose([got.half_len, got.half_wid], [hl, hw], atol=1e-3)
+        assert int(got.cells) == m.sum()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_stair_instances_match_numpy(seed):
+    rng = np.random.default_rng(seed)
+    m = np.zeros((M, M), bool)
+    for _ in range(rng.integers(2, 5)):
+        m |= rotated_rect_mask(rng)
+    m |= rng.random(m.shape) > 0.99                       # specks
+    for K in (CFG.S, 2):
+        got = jax.jit(T.stair_instances, static_argnums=(1, 2))(jnp.asarray(m), K, CFG.min_stair_cells)
+        ref = stair_instances_np(m, K, CFG.min_stair_cells)
+        n = len(ref)
+        assert (np.asarray(got.cells[:n]) == [r[0] for r in ref]).all() and (got.cells[n:] == 0).all()
+        for k, (_, cen, ax, hl, hw) in enumerate(ref):
+            np.testing.assert_allclose(got.centre[k], cen, atol=1e-3)
+            assert abs(float(np.dot(got.axis[k], ax))) > 1 - 1e-4
+            np.testing.assert_allclose([got.half_len[k], got.half_wid[k]], [hl, hw], atol=1e-3)
+
+
+def random_topology(rng):
+    F, S = CFG.F, CFG.S
+    seen = np.r_[True, rng.random(F - 1) < 0.7]
+    floors = np.flatnonzero(seen)
+    valid = rng.random(S) < 0.7
+    fa = np.where(valid, rng.choice(floors, S), -1)
+    visited = valid & (rng.random(S) < 0.5) & (len(floors) > 1)
+    fb = np.array([rng.choice(floors[floors != a]) if v else -1 for a, v in zip(fa, visited)])
+    unreachable = valid & (rng.random(S) < 0.2)
+    fails = np.where(unreachable, CFG.max_fails, rng.integers(0, CFG.max_fails, S))
+    t = FST.init()
+    return replace(t, seen=jnp.asarray(seen), done=jnp.asarray(seen & (rng.random(F) < 0.6)),
+                   valid=jnp.asarray(valid), floor_a=jnp.asarray(fa, jnp.int32),
+                   floor_b=jnp.asarray(fb, jnp.int32), visited=jnp.asarray(visited),
+                   unreachable=jnp.asarray(unreachable), fails=jnp.asarray(fails, jnp.int32),
+                   centre=jnp.asarray(rng.uniform(0, M, (S, 2)), jnp.float32),
+                   floor=jnp.int32(rng.choice(floors)))
+
+
+def test_choose_stair_matches_numpy():
+    rng = np.random.default_rng(0)
+    choose = jax.jit(T.choose_stair)
+    kinds = set()
+    for _ in range(200):
+        t = random_topology(rng)
+        rc = rng.uniform(0, M, 2)
+        got = int(choose(t, jnp.asarray(rc, jnp.float32)))
+        tn = jax.tree.map(np.asarray, t)
+        assert got == choose_stair_np(tn, rc)
+        kinds.add(-1 if got < 0 else int(tn.visited[got]))
+    assert kinds == {-1, 0, 1}               # no stair, an open stair, a route: all exercised
+
+
+# --- scripted sequences ----------------------------------------------------------------------------
+STAIR = np.zeros((M, M), bool)
+STAIR[30:34, 20:36] = True                    # c = (32, 28), run along +col, half 8 x 2 cells
+
+
+class Script:
+    """Feeds frames to one topology; each frame's belief adds one explored cell unless gain=False."""
+
+    def __init__(self, topo=None):
+        self.topo = FST.init() if topo is None else topo
+        self.n = 0
+        self.states = []
+
+    def frame(self, row, col, z=0.0, cov=-1.0, stair=None, gain=True, times=1):
+        for _ in range(times):
+            b = np.zeros(M * M, np.uint8)
+            if gain:
+                self.n += 1
+                b[:self.n] = EXPLORED
+            s = np.zeros((M, M), bool) if stair is None else stair
+            self.topo = UPDATE(self.topo, jnp.array([row, col, z, 0.0]), b.reshape(M, M), s, cov)
+            self.states.append(int(self.topo.state))
+        return self
+
+    def goal(self, explorer=(1.0, 2.0)):
+        g, stop = GOAL(self.topo, jnp.asarray(explorer, jnp.float32))
+        return np.asarray(g), bool(stop)
+
+
+def edge_at(topo, centre):
+    """The index of the valid edge whose c_k is ``centre``."""
+    d = np.where(topo.valid, np.linalg.norm(np.asarray(topo.centre) - centre, axis=1), np.inf)
+    assert d.min() < 1e-3, d
+    return int(np.argmin(d))
+
+
+def climb(s, upto_col=40, z_top=3.0):
+    """Walk along the stair's run from col 19.5 to ``upto_col`` while z rises, then stand there
+    for floor_confirm frames."""
+    for c_ in np.arange(19.5, upto_col + 0.1, 1.0):
+        s.frame(32, c_, z=z_top * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    return s.frame(32, upto_col, z=z_top, gain=False, times=CFG.floor_confirm)
+
+
+def test_algorithm2_two_floors():
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR, times=3)
+    t = s.topo
+    assert s.states == [EF] * 3 and int(t.valid.sum()) == 1 and int(t.floor) == 0
+    np.testing.assert_allclose(t.centre[0], [32, 28], atol=1e-4)
+    assert (s.goal()[0] == [1, 2]).all()                          # ExploringFloor: the explorer's goal
+    s.frame(15, 15, cov=0.96)                                     # f_done, a stair not visited
+    assert s.states[-1] == GTS                                    # Cond 1
+    g, stop = s.goal()
+    np.testing.assert_allclose(g, [32, 28], atol=1e-4)            # c_{k*}
+    assert not stop
+    s.frame(32, 19.5, gain=False)
+    assert s.states[-1] == OS and float(s.topo.entrance[0]) == -1  # Cond 2, entered at -axis
+    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)  # far end, away from entrance
+    climb(s)
+    assert OS in s.states and s.states[-1] == EF                 # Cond 3 on leaving the rectangle
+    t = s.topo
+    assert int(t.floor) == 1 and bool(t.seen[1]) and abs(float(t.z[1]) - 3.0) < 1e-5
+    assert int(t.floor_b[0]) == 1 and bool(t.visited[0]) and int(t.arriving) == -1
+    top = np.zeros((M, M), bool)
+    top[30:34, 28:36] = True                                      # the stair's top, seen from floor 1
+    s.frame(32, 45, z=3.0, cov=0.3, stair=top, times=3)
+    assert int(s.topo.valid.sum()) == 1 and s.states[-1] == EF    # the same edge, no duplicate
+    s.frame(32, 45, z=3.0, cov=0.97)
+    assert s.states[-1] == AE                                     # Cond 4
+    g, stop = s.goal()
+    assert stop and np.allclose(g, [32, 45])
+    assert bool(s.topo.done[0]) and bool(s.topo.done[1])
+
+
+def test_f_done_without_coverage():
+    s = Script().frame(10, 10, times=5).frame(10, 10, gain=False, times=CFG.t_thre - 1)
+    assert s.states[-1] == EF
+    s.frame(10, 10, gain=False)                                   # T_thre frames with no new area
+    assert s.states[-1] == AE                                     # no stair: Cond 4
+    s = Script().frame(10, 10, times=CFG.floor_budget)
+    assert s.states[-1] == EF
+    s.frame(10, 10)                                               # the time budget
+    assert s.states[-1] == AE
+
+
+def test_graph_grows_without_duplicates():
+    part = np.zeros((M, M), bool)
+    part[30:34, 20:27] = True                                     # the near part of the stair first
+    s = Script().frame(15, 15, stair=part)
+    assert int(s.topo.valid.sum()) == 1 and float(s.topo.half_len[0]) < 5
+    s.frame(15, 15, stair=STAIR, times=2)                         # the whole stair, twice
+    t = s.topo
+    assert int(t.valid.sum()) == 1 and abs(float(t.half_len[0]) - 8) < 1e-4   # refitted
+    other = np.zeros((M, M), bool)
+    other[5:20, 50:54] = True
+    speck = np.zeros((M, M), bool)
+    speck[55:58, 5:8] = True                                      # 9 cells < min_stair_cells
+    s.frame(15, 15, stair=other | speck)
+    t = s.topo
+    assert int(t.valid.sum()) == 2 and int(t.floor_a[1]) == 0 and int(t.floor_b[1]) == -1
+    np.testing.assert_allclose(t.centre[1], [12.5, 52], atol=1e-4)
+    assert abs(abs(float(t.axis[1, 0])) - 1) < 1e-5               # run along rows
+
+
+def test_going_to_the_nearest_stair():
+    other = np.zeros((M, M), bool)
+    other[5:20, 50:54] = True                                     # c = (12.5, 52)
+    s = Script().frame(15, 45, stair=STAIR | other).frame(15, 45, cov=0.99)
+    near, far = edge_at(s.topo, (12.5, 52)), edge_at(s.topo, (32, 28))
+    assert s.states[-1] == GTS and int(s.topo.target) == near     # nearer to (15, 45)
+    np.testing.assert_allclose(s.goal()[0], [12.5, 52], atol=1e-4)
+    s.frame(30, 25, gain=False)                                   # now nearer the other
+    assert int(s.topo.target) == far
+
+
+def test_on_stair_goal_hand_made():
+    rect = T.Rect(jnp.array([10.0, 20.0]), jnp.array([0.6, 0.8]), jnp.float32(5), jnp.float32(2),
+                  jnp.int32(0))
+    # entrance on the +axis side: the goal is past the -axis short side, on the centre line
+    np.testing.assert_allclose(T.on_stair_goal(rect, 1.0, 3.0), [10 - 0.6 * 8, 20 - 0.8 * 8], atol=1e-5)
+    np.testing.assert_allclose(T.on_stair_goal(rect, -1.0, 3.0), [10 + 0.6 * 8, 20 + 0.8 * 8], atol=1e-5)
+    assert bool(T.inside_rectangle(jnp.array([10 + 0.6 * 5, 20 + 0.8 * 5]), rect, 0.01))
+    assert not bool(T.inside_rectangle(jnp.array([10 - 0.8 * 2.5, 20 + 0.6 * 2.5]), rect, 0.1))
+
+
+# --- cases that must not break it ------------------------------------------------------------------
+def test_unreachable_stair():
+    other = np.zeros((M, M), bool)
+    other[5:20, 50:54] = True
+    s = Script().frame(15, 15, stair=STAIR | other).frame(15, 15, cov=0.99)
+    near, far = edge_at(s.topo, (32, 28)), edge_at(s.topo, (12.5, 52))
+    assert s.states[-1] == GTS and int(s.topo.target) == near
+    s.frame(15, 15, gain=False, times=CFG.stall_frames)           # no progress
+    assert int(s.topo.fails[near]) == 1
+    s.frame(15, 15, gain=False)
+    assert int(s.topo.target) == far                              # the other one now
+    s.frame(15, 15, gain=False, times=CFG.stall_frames * 4)       # neither can be approached
+    t = s.topo
+    assert bool(t.unreachable[near]) and bool(t.unreachable[far])
+    first = s.states.index(AE)                                    # nothing reachable is left:
+    assert set(s.states[first:]) == {AE}                          # it stopped, and stays stopped
+
+
+def test_stair_leading_to_an_explored_floor():
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR).frame(15, 15, cov=0.99)
+    s.frame(32, 19.5, gain=False)
+    climb(s)
+    down = np.zeros((M, M), bool)
+    down[50:54, 40:60] = True                                     # another stair, seen on floor 1
+    s.frame(52, 35, z=3.0, cov=0.5, stair=down).frame(52, 35, z=3.0, cov=0.99)
+    assert s.states[-1] == GTS and int(s.topo.target) == 1 and int(s.topo.floor_a[1]) == 1
+    s.frame(52, 39.5, z=3.0, gain=False)
+    assert s.states[-1] == OS
+    for c_ in np.arange(39.5, 62, 1.0):                            # it leads down to floor 0
+        s.frame(52, c_, z=3.0 * (1 - np.clip((c_ - 39.5) / 21, 0, 1)), gain=False)
+    s.frame(52, 62, z=0.0, gain=False, times=CFG.floor_confirm + 2)
+    t = s.topo
+    assert int(t.seen.sum()) == 2 and int(t.floor) == 0           # no third node
+    assert int(t.floor_b[1]) == 0 and bool(t.visited[1])
+    assert s.states[-1] == AE                                     # floor 0 done, all stairs visited
+
+
+def test_routes_back_through_a_traversed_stair():
+    other = np.zeros((M, M), bool)
+    other[5:20, 50:54] = True
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR | other).frame(15, 15, cov=0.99)
+    a, b = edge_at(s.topo, (32, 28)), edge_at(s.topo, (12.5, 52))
+    assert int(s.topo.target) == a                                # the nearer one first
+    s.frame(32, 19.5, gain=False)
+    climb(s)                                                      # up to floor 1
+    s.frame(32, 41, z=3.0, cov=0.99)                              # floor 1 done, b still open below
+    t = s.topo
+    assert s.states[-1] == GTS and int(t.target) == a and int(t.floor) == 1  # back through a
+    s.frame(32, 36.5, z=3.0, gain=False)
+    assert s.states[-1] == OS and float(s.topo.entrance[a]) == 1
+    np.testing.assert_allclose(s.goal()[0], [32, 28 - 8 - 5], atol=1e-3)     # downwards
+    for c_ in np.arange(36.5, 16, -1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 16, gain=False, times=CFG.floor_confirm + 1)
+    t = s.topo
+    assert int(t.floor) == 0 and int(t.floor_a[a]) == 0 and int(t.floor_b[a]) == 1
+    assert s.states[-1] == GTS and int(t.target) == b             # and on to the open stair
+
+
+def test_floor_without_stair():
+    s = Script().frame(10, 10, cov=0.5, times=3).frame(10, 10, cov=0.96)
+    assert s.states == [EF, EF, EF, AE] and int(s.topo.valid.sum()) == 0
+
+
+def test_detector_misses_a_stair_for_a_while():
+    part = np.zeros((M, M), bool)
+    part[30:34, 26:36] = True
+    s = Script().frame(15, 15, stair=part).frame(15, 15, times=5)  # seen once, then missed
+    assert int(s.topo.valid.sum()) == 1
+    shifted = np.zeros((M, M), bool)
+    shifted[30:34, 20:30] = True                                   # seen again, another part
+    s.frame(15, 15, stair=shifted).frame(15, 15, cov=0.99)
+    t = s.topo
+    assert int(t.valid.sum()) == 1 and s.states[-1] == GTS         # one edge: the masks accumulated
+    assert bool(t.stair_map[0][STAIR].all()) and abs(float(t.half_len[0]) - 8) < 1e-4
+
+
+def test_pose_jumps():
+    s = Script().frame(15, 15, stair=STAIR, times=2)
+    s.frame(900.0, -400.0, times=2)                               # x, y far off the map
+    s.frame(15, 15, z=3.2)                                        # one frame of a wrong z
+    s.frame(15, 15, times=2)
+    t = s.topo
+    assert int(t.seen.sum()) == 1 and int(t.floor) == 0 and int(t.valid.sum()) == 1
+    assert s.states == [EF] * 7 and bool(t.pose_ok)
+    before = t
+    s.frame(np.nan, 15, z=0.0)
+    t = s.topo
+    assert not bool(t.pose_ok) and int(t.frame) == int(before.frame) + 1
+    for name in ("state", "floor", "seen", "valid", "explored_cells", "pose"):
+        np.testing.assert_array_equal(getattr(t, name), getattr(before, name))
+    s.frame(15, 15)
+    assert bool(s.topo.pose_ok)
+    s.frame(15, 15, z=1.2, times=10)                              # between floors: no floor at all
+    assert int(s.topo.seen.sum()) == 1
+
+
+def test_climb_that_changes_no_floor():
+    s = Script().frame(15, 15, stair=STAIR).frame(15, 15, cov=0.99)
+    s.frame(32, 19.5, gain=False)
+    assert s.states[-1] == OS
+    s.frame(32, 17, gain=False)                                   # back out through the entrance
+    assert s.states[-1] == EF and int(s.topo.arriving) == 0
+    s.frame(32, 17, gain=False, times=CFG.arrive_frames)
+    t = s.topo
+    assert int(t.fails[0]) == 1 and int(t.arriving) == -1 and int(t.seen.sum()) == 1
+    s.frame(32, 17, gain=False)
+    assert s.states[-1] == GTS and int(s.topo.target) == 0         # and tries again
+
+
+# --- batching, jit, helpers -----------------------------------------------------------------------
+def test_vmap_matches_unbatched():
+    rng = np.random.default_rng(1)
+    B, n = 3, 12
+    poses = np.stack([rng.uniform(10, 50, (n, B)), rng.uniform(10, 50, (n, B)),
+                      np.where(rng.random((n, B)) < 0.3, 3.0, 0.0), np.zeros((n, B))], -1)
+    beliefs = (rng.random((n, B, M, M)) < 0.02).astype(np.uint8) * EXPLORED
+    stairs = np.zeros((n, B, M, M), bool)
+    stairs[:, 1] = STAIR
+    stairs[3:, 2, 5:20, 50:54] = True
+    covs = rng.uniform(0.5, 1.0, (n, B)).astype(np.float32)
+    batched = jax.jit(jax.vmap(FST.update))
+    tb = jax.tree.map(lambda x: jnp.stack([x] * B), FST.init())
+    singles = [FST.init() for _ in range(B)]
+    for i in range(n):
+        tb = batched(tb, poses[i].astype(np.float32), beliefs[i], stairs[i], covs[i])
+        singles = [UPDATE(singles[b], poses[i, b], beliefs[i, b], stairs[i, b], covs[i, b]) for b in range(B)]
+    for b in range(B):
+        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x[b], y), tb, singles[b])
+    assert len({int(s.state) for s in singles} | {int(s.valid.sum()) for s in singles}) > 1
+    # and without jit, one step is the same
+    eager = FST.update(singles[1], poses[0, 1], beliefs[0, 1], stairs[0, 1], covs[0, 1])
+    jitted = UPDATE(singles[1], poses[0, 1], beliefs[0, 1], stairs[0, 1], covs[0, 1])
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, atol=1e-5), eager, jitted)
+
+
+def test_local_action_round_trip():
+    pose = jnp.array([100.3, 57.8, 0.0, 1.0])
+    goal = jnp.array([90.0, 70.5])
+    a = T.local_action(goal, pose, 120)
+    np.testing.assert_allclose(a, [70.5 - 57 + 60, 90 - 100 + 60])
+    np.testing.assert_allclose(T.global_goal(a, pose, 120), goal)
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="TopologyConfig.floor_tol_m"):
+        T.TopologyConfig(floor_tol_m=3.0)
+    with pytest.raises(ValueError, match="TopologyConfig.max_fails"):
+        dataclasses.replace(CFG, max_fails=0)
