@@ -34,6 +34,7 @@ from envs.maps import load_map_folder
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint, report
+from lite_jax.bundle import BundleError, load_bundle
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
 from lite_jax.policies import POLICIES, make_policy
 from lite_jax.rollout import policy_goals, random_goals, record_episodes
@@ -71,26 +72,46 @@ def fail(msg):
     sys.exit(f"eval.py: {msg}")
 
 
+SHIPPED = Path(__file__).resolve().parent / "lite_jax" / "bundles"   # trained weights (RESULTS.md)
+
+
+def load_policy(path):
+    """(name, policy, world config, training preset) of a bundle directory or a train.py
+    policy.npz."""
+    if not os.path.exists(path):
+        fail(f"checkpoint {path} does not exist")
+    if os.path.isdir(path) and not os.path.exists(os.path.join(path, "bundle.json")) \
+            and os.path.exists(os.path.join(path, "policy.npz")):
+        path = os.path.join(path, "policy.npz")   # a run directory of train.py
+    if os.path.isdir(path) or path.endswith("bundle.json"):
+        try:
+            policy, spec = load_bundle(path)
+        except BundleError as e:
+            fail(e)
+        cfg = WorldConfig(**spec["world"])
+        return spec["policy"], policy, cfg, spec.get("training", {}).get("preset") or "hm3d"
+    meta = checkpoint.load_meta(path)
+    name = meta.get("policy")
+    if name not in POLICIES:
+        fail(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+    cfg = WorldConfig(**meta["config"]["world"])
+    try:
+        policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), cfg.L))
+    except ValueError as e:
+        fail(e)
+    return name, policy, cfg, meta["config"]["train"]["preset"]
+
+
 def load_checkpoints(paths):
-    """Policies of train.py checkpoints, labelled with the paper's names; their world configs must
-    agree on everything that changes the metrics."""
+    """Policies of bundles or train.py checkpoints, labelled with the paper's names; their world
+    configs must agree on everything that changes the metrics."""
     out = []
     for path in paths:
-        if not os.path.exists(path):
-            fail(f"checkpoint {path} does not exist")
-        meta = checkpoint.load_meta(path)
-        name = meta.get("policy")
-        if name not in POLICIES:
-            fail(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
-        cfg = WorldConfig(**meta["config"]["world"])
-        try:
-            policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), cfg.L))
-        except ValueError as e:
-            fail(e)
+        name, policy, cfg, preset = load_policy(path)
         label = POLICY_LABELS.get(name, name)
         if name == "lite2d" and cfg.frontier_weight == 0:
             label = "LITE-2D w.o. Frontier"
-        out.append(Checkpoint(label, policy, cfg, meta["config"]["train"]["preset"]))
+        out.append(Checkpoint(label, policy, cfg, preset))
         diff = [f.name for f in dataclasses.fields(cfg) if f.name not in TRAINING_ONLY
                 and getattr(cfg, f.name) != getattr(out[0].world, f.name)]
         if diff:
@@ -99,7 +120,8 @@ def load_checkpoints(paths):
     labels = [c.label for c in out]
     for c, path in zip(out, paths):
         if labels.count(c.label) > 1:
-            c.label += f" ({Path(path).resolve().parent.name})"
+            p = Path(path).resolve()
+            c.label += f" ({(p if p.is_dir() else p.parent).name})"
     return out
 
 
@@ -213,8 +235,10 @@ def slug(text):
 def main(argv=None):
     t_start = time.perf_counter()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", action="append", default=[],
-                    help="a policy.npz written by train.py (repeatable: one row each)")
+    ap.add_argument("--checkpoint", action="append", default=None,
+                    help="a bundle directory (python -m lite_jax.export), a train.py run directory "
+                    "or its policy.npz (repeatable: one row each; default: the shipped LITE-2D and "
+                    "ANS Global bundles, if --methods is not given either)")
     ap.add_argument("--methods", default=",".join(BASELINES),
                     help=f"comma-separated baselines: {', '.join(BASELINES)} (checkpoints add theirs)")
     ap.add_argument("--datasets", help=f"comma-separated: {', '.join(PRESETS)} (procedural) or map "
@@ -244,6 +268,9 @@ def main(argv=None):
     except ValueError:
         fail(f"--seeds {a.seeds!r}: expected comma-separated integers")
     over = world_overrides(a.set)
+    if a.checkpoint is None:   # the shipped policies join the default sweep
+        a.checkpoint = [] if a.methods != ",".join(BASELINES) else \
+            [str(SHIPPED / n) for n in ("lite2d", "ans_global") if (SHIPPED / n / "bundle.json").exists()]
     checkpoints = load_checkpoints(a.checkpoint)
     if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:
         fail(f"--set L: the checkpoints' policies take L={checkpoints[0].world.L}")

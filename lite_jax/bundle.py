@@ -214,7 +214,8 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
         },
         "action": ACTION,
         "world": world,
-        "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames")},
+        "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames"),
+                     "preset": meta.get("config", {}).get("train", {}).get("preset")},
         "versions": {"lite_jax": _version("lite-jax"), "jax": jax.__version__, "numpy": np.__version__},
     }
     os.makedirs(out_dir, exist_ok=True)

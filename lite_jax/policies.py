@@ -7,7 +7,7 @@ Every policy maps ONE observation to (mean [2], log_std [2], value []):
   orientation: int32 [] heading in 5-degree bins, 0..71.
 The action a_t is a global goal (x, y) = (col, row) in the local L x L map. The policy gives a
 diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
-sample to the map (as ANS does). PPO takes the log-prob (``normal_log_prob``) of u, not of the
+sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO takes the log-prob (``normal_log_prob``) of u, not of the
 squashed goal, so no change-of-variables term is needed. log_std is a learnable,
 state-independent vector (PPO convention), initialised at log(pi / sqrt 3): the std of the
 logistic distribution, whose sigmoid is uniform, so an untrained policy spreads its goals over
@@ -50,45 +50,39 @@ def _mlp(layers, x):
     return layers[-1](x)
 
 
-def _heads(key, d_in, hidden):
-    """Goal-generation head: two fully connected branches, goal mean (2) and value (1)."""
-    k = jax.random.split(key, 4)
-    h = orthogonal(math.sqrt(2))
-    actor = (Linear.init(k[0], d_in, hidden, h), Linear.init(k[1], hidden, 2, orthogonal(0.01)))
-    critic = (Linear.init(k[2], d_in, hidden, h), Linear.init(k[3], hidden, 1, orthogonal(1.0)))
-    return actor, critic
-
-
 # --- LITE-2D -----------------------------------------------------------------------------------
 @pytree_dataclass
 class Lite2D:
-    """CNN feature extractor -> P^2 tokens + positional embedding -> transformer encoder -> mean pool
-    (+ orientation embedding) -> goal-generation head. P = L / 16 (P^2 = 225 at L = 240).
+    """CNN feature extractor -> P^2 tokens + positional embedding -> transformer encoder ->
+    goal-generation head with two fully connected branches. P = L / 16 (P^2 = 225 at L = 240).
+
+    Goal branch: an MLP over each token (with the orientation embedding) gives a logit per patch;
+    the goal mean is the soft-argmax of the patch centres, mean = logit(sum_i p_i c_i / L), so
+    the goal is placed where the attention-encoded tokens point (a mean-pooled token fed to an FC
+    layer learned less: held-out CR 0.880 vs 0.915 after 15 M frames, RESULTS.md). Value branch:
+    an MLP over the mean-pooled tokens and the orientation embedding.
 
     attention=False (LITE-2D w.o. Attention): the C x P x P features are flattened into a fully
-    connected layer instead of tokens + encoder. orientation=False (w.o. Orientation): no
-    orientation embedding in the head.
+    connected layer, whose output feeds both branches (the goal branch then regresses the mean).
+    orientation=False (w.o. Orientation): no orientation embedding.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
     pos_embed: jax.Array | None  # learnable positional embedding [P^2, d]
     blocks: tuple          # transformer encoder (TransformerBlock x depth)
-    norm: LayerNorm | None  # final LayerNorm before mean pooling
+    norm: LayerNorm | None  # final LayerNorm of the tokens
     flat: Linear | None    # w.o. Attention: P^2 C -> d
     orient: Embedding | None  # orientation embedding [72, d_o]
-    reduce: Linear | None  # head="flatten": per-token projection d -> d_r before flattening
-    actor: tuple           # goal branch -> mean [2] (head="spatial": a logit per token)
+    actor: tuple           # goal branch: a logit per token (w.o. Attention: the mean [2])
     critic: tuple          # value branch -> V(s)
     log_std: jax.Array     # [2]
     attention: bool = static_field(default=True)
     orientation: bool = static_field(default=True)
-    head: str = static_field(default="pool")
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
-             d_orient=8, hidden=256, attention=True, orientation=True, head="pool", d_reduce=8,
-             goal_std=GOAL_STD_INIT):
+             d_orient=8, hidden=256, attention=True, orientation=True, goal_std=GOAL_STD_INIT):
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
@@ -106,19 +100,14 @@ class Lite2D:
         else:
             flat = Linear.init(next(keys), P * P * C, d, orthogonal(math.sqrt(2)))
         orient = Embedding.init(next(keys), N_ORIENTATIONS, d_orient) if orientation else None
-        d_o = d_orient if orientation else 0
-        reduce = None
-        d_h = d
-        if head == "flatten" and attention:
-            reduce = Linear.init(next(keys), d, d_reduce)
-            d_h = P * P * d_reduce
-        actor, critic = _heads(next(keys), d_h + d_o, hidden)
-        if head == "spatial" and attention:
-            k1, k2 = jax.random.split(next(keys))
-            actor = (Linear.init(k1, d + d_o, hidden, orthogonal(math.sqrt(2))),
-                     Linear.init(k2, hidden, 1, orthogonal(0.01)))
-        return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, reduce, actor, critic,
-                      jnp.full((2,), math.log(goal_std), jnp.float32), attention, orientation, head)
+        d_in = d + (d_orient if orientation else 0)
+        ka, kc = jax.random.split(next(keys))
+        actor = (Linear.init(ka, d_in, hidden, orthogonal(math.sqrt(2))),
+                 Linear.init(jax.random.fold_in(ka, 1), hidden, 1 if attention else 2, orthogonal(0.01)))
+        critic = (Linear.init(kc, d_in, hidden, orthogonal(math.sqrt(2))),
+                  Linear.init(jax.random.fold_in(kc, 1), hidden, 1, orthogonal(1.0)))
+        return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
+                      jnp.full((2,), math.log(goal_std), jnp.float32), attention, orientation)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -132,35 +121,28 @@ class Lite2D:
         return Lite2D._features_of(self.cnn, maps)
 
     def tokens(self, maps):
+        """The encoder's output tokens [P^2, d]."""
         f = self.features(maps)
-        tokens = self.patch(f.reshape(-1, f.shape[-1])) + self.pos_embed   # [P^2, d]
+        tokens = self.patch(f.reshape(-1, f.shape[-1])) + self.pos_embed
         for block in self.blocks:
             tokens = block(tokens)
         return self.norm(tokens)
 
-    def encode(self, maps):
-        if not self.attention:
-            return jax.nn.relu(self.flat(self.features(maps).reshape(-1)))
-        t = self.tokens(maps)
-        if self.head == "flatten":
-            return jax.nn.relu(self.reduce(t)).reshape(-1)
-        return t.mean(0)                                                     # mean pool -> [d]
-
     def __call__(self, maps, orientation):
         o = [self.orient(orientation)] if self.orientation else []
-        if self.attention and self.head == "spatial":
-            t = self.tokens(maps)
-            n = t.shape[0]
-            P = math.isqrt(n)
-            logits = _mlp(self.actor, jnp.concatenate([t] + [jnp.broadcast_to(x, (n, x.shape[-1])) for x in o], -1))[:, 0]
-            p = jax.nn.softmax(logits)
-            centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P             # patch centres / L
-            xy = jnp.stack([(p.reshape(P, P).sum(0) * centre).sum(), (p.reshape(P, P).sum(1) * centre).sum()])
-            mean = jnp.log(xy) - jnp.log1p(-xy)                                 # logit: sigmoid(mean) * L = soft-argmax
-            h = jnp.concatenate([t.mean(0)] + o)
-            return mean, self.log_std, _mlp(self.critic, h)[0]
-        h = jnp.concatenate([self.encode(maps)] + o)
-        return _mlp(self.actor, h), self.log_std, _mlp(self.critic, h)[0]
+        if not self.attention:
+            h = jnp.concatenate([jax.nn.relu(self.flat(self.features(maps).reshape(-1)))] + o)
+            return _mlp(self.actor, h), self.log_std, _mlp(self.critic, h)[0]
+        t = self.tokens(maps)
+        n = t.shape[0]
+        P = math.isqrt(n)
+        per_token = jnp.concatenate([t] + [jnp.broadcast_to(x, (n, x.shape[-1])) for x in o], -1)
+        p = jax.nn.softmax(_mlp(self.actor, per_token)[:, 0]).reshape(P, P)   # [row, col]
+        centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P                 # patch centres / L
+        xy = jnp.stack([p.sum(0) @ centre, p.sum(1) @ centre])                 # (x, y) = (col, row)
+        mean = jnp.log(xy) - jnp.log1p(-xy)            # sigmoid(mean) * L is the soft-argmax
+        h = jnp.concatenate([t.mean(0)] + o)
+        return mean, self.log_std, _mlp(self.critic, h)[0]
 
 
 # --- ANS Global policy (Chaplot et al. 2020), the paper's learned baseline ------------------------
@@ -213,8 +195,6 @@ class AnsGlobal:
 # --- factory ------------------------------------------------------------------------------------
 POLICIES = {
     "lite2d": lambda key, L, **kw: Lite2D.init(key, L, **kw),
-    "lite2d_flatten": lambda key, L, **kw: Lite2D.init(key, L, head="flatten", **kw),
-    "lite2d_spatial": lambda key, L, **kw: Lite2D.init(key, L, head="spatial", **kw),
     "lite2d_no_attention": lambda key, L, **kw: Lite2D.init(key, L, attention=False, **kw),
     "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),

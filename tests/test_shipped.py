@@ -1,0 +1,41 @@
+"""The trained bundles shipped in lite_jax/bundles load, and LITE-2D beats random goals with them."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.procedural import generate_split
+from envs.world import EnvParams, World, WorldConfig
+from lite_jax.bundle import load_bundle
+from lite_jax.rollout import policy_goals, random_goals, run_episodes
+
+SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "lite_jax", "bundles")
+NAMES = ("lite2d", "ans_global", "lite2d_no_frontier")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shipped_bundle_loads_and_answers(name):
+    policy, spec = load_bundle(os.path.join(SHIPPED, name))
+    assert spec["training"]["frames"] >= 15_000_000            # the paper's 15 M frames
+    L = spec["observation"]["L"]
+    assert (L, spec["observation"]["M"]) == (240, 480)
+    maps = jax.random.bernoulli(jax.random.PRNGKey(0), 0.3, (8, L, L)).astype(jnp.uint8)
+    mean, log_std, value = policy(maps, jnp.int32(5))
+    assert mean.shape == (2,) and log_std.shape == (2,) and np.isfinite(float(value))
+
+
+def test_shipped_lite2d_beats_random_goals_on_test_floors():
+    policy, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
+    world = World(WorldConfig(**spec["world"]))
+    n = 6
+    params = EnvParams.from_floors(generate_split("hm3d", "test", 0, n, M=world.config.M))
+    ids = jnp.arange(n)
+    ev = jax.jit(lambda choose, k: run_episodes(world, params, choose, k, ids)[0]["coverage_ratio"],
+                 static_argnums=0)
+    key = jax.random.PRNGKey(0)
+    cr_policy = np.asarray(ev(policy_goals(policy, world.config.L), key))
+    cr_random = np.asarray(ev(random_goals(world.config.L), key))
+    # on 64 held-out floors: 0.915 vs 0.802 (RESULTS.md); a clear margin on these 6 too
+    assert cr_policy.mean() > cr_random.mean() + 0.03, (cr_policy, cr_random)
