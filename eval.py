@@ -180,14 +180,21 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def compile_episodes(world, params, choose, n_record):
-    """record_episodes of one explorer on every floor of ``params``, compiled: key -> results."""
+def compile_episodes(world, params, choose, n_record, mesh=None):
+    """record_episodes of one explorer on every floor of ``params``, compiled: (key, params) ->
+    results. With a ``mesh`` the floors (the env axis) are split over its "data" devices and XLA
+    partitions the episode batch (every op is per env), parameters replicated."""
     ids = jnp.arange(params.num_floors)
-    return jax.jit(lambda k, p: record_episodes(world, p, choose, k, ids, n_record)) \
-        .lower(jax.random.PRNGKey(0), params).compile()
+    if mesh is not None:
+        if params.num_floors % mesh.devices.size:
+            fail(f"--floors {params.num_floors} do not split over {mesh.devices.size} devices")
+        ids = jax.device_put(ids, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
+    run = jax.jit(lambda k, p, i: record_episodes(world, p, choose, k, i, n_record)) \
+        .lower(jax.random.PRNGKey(0), params, ids).compile()
+    return lambda k, p: run(k, p, ids)
 
 
-def sweep(methods, datasets, seeds, n_video=0):
+def sweep(methods, datasets, seeds, n_video=0, mesh=None):
     """Every method on every data set and seed. ``methods``: [(label, world -> choose)].
 
     Returns the table rows, the mean curves {dataset: {method: {frames, CR, CA}}}, the speed of
@@ -201,7 +208,7 @@ def sweep(methods, datasets, seeds, n_video=0):
         for label, make in methods:
             bar.show(f"{label} {ds.name} compiling")
             t0 = time.perf_counter()
-            run = compile_episodes(ds.world, ds.params, make(ds.world), n_rec)
+            run = compile_episodes(ds.world, ds.params, make(ds.world), n_rec, mesh)
             compile_s, seconds, per_seed = time.perf_counter() - t0, 0.0, []
             for i, seed in enumerate(seeds):
                 t0 = time.perf_counter()
@@ -256,6 +263,8 @@ def main(argv=None):
     ap.add_argument("--table2", action="store_true",
                     help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="split each batch of floors over this many devices (0: all)")
     a = ap.parse_args(argv)
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
@@ -292,7 +301,13 @@ def main(argv=None):
         print(f"{ds.name}: {ds.params.num_floors} floors ({ds.source}), L={c.L} M={c.M}, "
               f"{c.episode_frames}-frame episodes, seeds {a.seeds}")
 
-    rows, curves, speed, videos = sweep(methods, datasets, seeds, a.video)
+    mesh = None
+    if a.devices != 1:
+        devs = jax.devices()
+        if a.devices > len(devs):
+            fail(f"--devices {a.devices}: only {len(devs)} present")
+        mesh = jax.sharding.Mesh(np.array(devs[:a.devices or len(devs)]), ("data",))
+    rows, curves, speed, videos = sweep(methods, datasets, seeds, a.video, mesh)
 
     out = a.out or os.path.join("runs", "eval-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     table = report.markdown(rows)

@@ -59,3 +59,34 @@ def test_sharded_update_equals_single_device_and_trains():
                        text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     assert "ok" in r.stdout
+
+
+EVAL = r"""
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh
+import eval as ev
+from envs.world import EnvParams, World, WorldConfig
+from envs import floor as fl
+from lite_jax.rollout import random_goals
+from tests.helpers import box_floor
+
+mesh = Mesh(np.array(jax.devices()), ("data",))
+world = World(WorldConfig(L=48, M=96, episode_frames=100, n_rays=32))
+params = EnvParams.from_floors(fl.stack_floors([box_floor(s) for s in range(4)]))
+one = ev.compile_episodes(world, params, random_goals(48), 0)(jax.random.PRNGKey(0), params)[0]
+four = ev.compile_episodes(world, params, random_goals(48), 0, mesh)(jax.random.PRNGKey(0), params)[0]
+cr = four["coverage_ratio"]
+assert not cr.sharding.is_fully_replicated, cr.sharding   # the episode batch was split
+for k in one:
+    assert np.allclose(np.asarray(one[k]), np.asarray(four[k]), atol=1e-5), k
+print("ok", np.asarray(cr[-1]))
+"""
+
+
+def test_sharded_evaluation_equals_single_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", EVAL], env=env, cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    assert "ok" in r.stdout
