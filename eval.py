@@ -263,6 +263,8 @@ def main(argv=None):
     ap.add_argument("--table2", action="store_true",
                     help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
+    ap.add_argument("--greedy", action="store_true",
+                    help="learned policies give their mean goal instead of sampling (as in training)")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch of floors over this many devices (0: all)")
     a = ap.parse_args(argv)
@@ -292,7 +294,8 @@ def main(argv=None):
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
     methods = [BASELINES[m] for m in names] + [
-        (c.label, lambda world, c=c: policy_goals(c.policy, world.config.L)) for c in checkpoints]
+        (c.label + (" (mean goal)" if a.greedy else ""),
+         lambda world, c=c: policy_goals(c.policy, world.config.L, a.greedy)) for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
     datasets = [load_dataset(n, a, checkpoints) for n in ds_names]

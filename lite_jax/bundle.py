@@ -42,7 +42,7 @@ CHANNELS = ["local obstacle", "local explored", "local position", "local trail",
 ACTION = {
     "convention": "goal (x, y) = (col, row) in the local L x L map = sigmoid(u) * L, "
                   "u ~ N(mean, exp(log_std)) (diagonal)",
-    "sample": "as in training; the deterministic goal sigmoid(mean) * L explores worse",
+    "sample": "as in training (how RESULTS.md evaluates); the mean goal is sigmoid(mean) * L",
     "clip": "goal clipped to [0, L - 1e-3]",
     "global_goal": "(row, col) = floor(agent (row, col)) - L // 2 + (y, x)",
     "outputs": {"mean": "float32 [2]", "log_std": "float32 [2]", "value": "float32 []"},

@@ -55,14 +55,15 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
     return curves, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, snaps)
 
 
-def policy_goals(policy, L):
-    """A learned policy as an explorer: goals sampled from it, as in training (the mean alone
-    is a poor explorer)."""
+def policy_goals(policy, L, greedy=False):
+    """A learned policy as an explorer: goals sampled from it, as in training, or its mean goal
+    (``greedy``)."""
     from lite_jax.policies import goal_from_sample
 
     def choose(key, obs):
         mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        return goal_from_sample(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), L)
+        noise = 0.0 if greedy else jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return goal_from_sample(mean + noise, L)
     return choose
 
 
