@@ -220,4 +220,4 @@ def test_cli_errors_are_clear(tmp_path):
     with pytest.raises(SystemExit, match="unknown world key 'bogus'"):
         ev.main(["--set", "bogus=1", "--floors", "1"])
     with pytest.raises(SystemExit, match="--table2 needs LITE-2D checkpoints"):
-        ev.main(["--table2"])
+        ev.main(["--table2", "--methods", "random"])
