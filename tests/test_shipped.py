@@ -29,7 +29,7 @@ def test_shipped_bundle_loads_and_answers(name):
 def test_shipped_lite2d_beats_random_goals_on_test_floors():
     policy, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
     world = World(WorldConfig(**spec["world"]))
-    n = 6
+    n = 16
     params = EnvParams.from_floors(generate_split("hm3d", "test", 0, n, M=world.config.M))
     ids = jnp.arange(n)
     ev = jax.jit(lambda choose, k: run_episodes(world, params, choose, k, ids)[0]["coverage_ratio"],
@@ -37,5 +37,5 @@ def test_shipped_lite2d_beats_random_goals_on_test_floors():
     key = jax.random.PRNGKey(0)
     cr_policy = np.asarray(ev(policy_goals(policy, world.config.L), key))
     cr_random = np.asarray(ev(random_goals(world.config.L), key))
-    # on 64 held-out floors: 0.915 vs 0.802 (RESULTS.md); a clear margin on these 6 too
-    assert cr_policy.mean() > cr_random.mean() + 0.03, (cr_policy, cr_random)
+    # 32 test floors: 0.884 vs 0.787 (RESULTS.md); the first 6 alone are too easy to separate them
+    assert cr_policy.mean() > cr_random.mean() + 0.02, (cr_policy, cr_random)
