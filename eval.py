@@ -11,6 +11,13 @@ procedural presets (small, hm3d at M=480, mp3d at M=720) and folders of real map
 Each (method, data set) is compiled once; each seed then runs every floor at once as one batch.
 The run folder gets table.md, table.csv, results.json (rows, curves, episodes/s), figure3.png,
 video-*.gif and, for the ablations, table2.md.
+
+  python eval.py --multi-floor --buildings 4 --methods random,nearest_frontier   # Table III
+
+--multi-floor runs every method inside the floor-stair topology (envs.multifloor) on procedural
+buildings of the held-out split (--split test: keys envs.multifloor.building_key, disjoint from
+train and val by construction) and writes table3.md / table3.csv / table3.json, map-*.png (each
+floor's final map) and topology-*.png (the final floor-stair graph).
 """
 import os
 
@@ -29,8 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.benchmark import append_rows, commit, machine
+from envs.building import stack_buildings
 from envs.floor import FloorError, stack_floors
 from envs.maps import load_map_folder
+from envs.multifloor import SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint, report
@@ -38,6 +47,7 @@ from lite_jax.bundle import BundleError, load_bundle
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
 from lite_jax.policies import POLICIES, make_policy
 from lite_jax.rollout import policy_goals, random_goals, record_episodes
+from lite_jax.topology import TopologyConfig
 
 BASELINES = {
     "random": ("Random goals", lambda world: random_goals(world.config.L)),
@@ -49,6 +59,9 @@ POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Atten
                  "lite2d_no_orientation": "LITE-2D w.o. Orientation", "ans_global": "ANS Global"}
 SMALL_WORLD = WorldConfig(L=120, M=240, episode_frames=500)   # the CPU default (configs/default.yaml)
 PAPER_WORLD = WorldConfig()                                   # L=240, M=480, 1000 frames
+# multi-floor on CPU: small buildings and the paper's L (the planner plans inside the local map: a 6 m
+# one often cannot route to a stair round a detour)
+MULTI_FLOOR_WORLD = WorldConfig(L=240, M=240, episode_frames=500)
 TRAINING_ONLY = ("M", "d_min", "d_max", "frontier_weight", "area_scale")   # no effect on metrics
 
 
@@ -235,6 +248,105 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None):
     return rows, curves, speed, videos
 
 
+def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
+    """Table III: every method inside the floor-stair topology on the held-out buildings."""
+    for flag, given in (("--datasets", a.datasets), ("--table2", a.table2), ("--rows", a.rows),
+                        ("--devices", a.devices != 1)):
+        if given:
+            fail(f"{flag} is not used with --multi-floor (buildings come from --preset and --split)")
+    if a.buildings < 1 or (a.floors_per_building or 1) < 1:
+        fail("--buildings and --floors-per-building must be at least 1")
+    preset = a.preset or "small"
+    base = checkpoints[0].world if checkpoints else MULTI_FLOOR_WORLD if preset == "small" else PAPER_WORLD
+    M = PRESETS[preset].default_M
+    try:
+        cfg = dataclasses.replace(base, **over, M=M)
+    except ValueError as e:
+        fail(f"--multi-floor: {preset} buildings (M={M}) with local map L={base.L}: {e}")
+    t0 = time.perf_counter()
+    try:
+        buildings = generate_buildings(a.split, 0, a.buildings, a.floors_per_building, preset, M)
+    except FloorError as e:
+        fail(e)
+    batch = stack_buildings(buildings)
+    B, F = batch.cells.shape[:2]
+    model, scenes = None, None
+    if a.sensing == "depth":
+        from envs.depth import scene_model
+        m, scenes = depth_scenes(buildings)
+        model, scenes = scene_model(m), jax.tree.map(jnp.asarray, scenes)
+    topo = TopologyConfig(F=F, S=max(8, batch.stair_on.shape[1]), M=M, cell_size=cfg.cell_size,
+                          success_coverage=cfg.success_coverage, floor_budget=cfg.episode_frames)
+    mfw = MultiFloorWorld(cfg, topo, a.sensing, frames_per_floor=a.frames_per_floor, model=model)
+    n_floors = np.asarray(batch.n_floors)
+    print(f"{B} {preset} buildings of the {a.split} split ({', '.join(map(str, n_floors))} floors; "
+          f"generated in {time.perf_counter() - t0:.0f} s), L={cfg.L} M={M}, {a.sensing} sensing, "
+          f"{mfw.frames_per_floor} frames per floor, seeds {a.seeds}")
+    batch = jax.tree.map(jnp.asarray, batch)
+    rows, per_building, speed, pictures = [], {}, [], []
+    bar = Progress(len(methods) * len(seeds))
+    for label, make in methods:
+        bar.show(f"{label} compiling")
+        t0 = time.perf_counter()
+        choose = make(mfw.world)
+        run = jax.jit(lambda k, b, sc: run_building_episodes(mfw, b, choose, k, scenes=sc)) \
+            .lower(jax.random.PRNGKey(0), batch, scenes).compile()
+        compile_s, seconds, outs = time.perf_counter() - t0, 0.0, []
+        for seed in seeds:
+            t0 = time.perf_counter()
+            outs.append(jax.device_get(run(jax.random.PRNGKey(seed), batch, scenes)))
+            seconds += time.perf_counter() - t0
+            bar.done += 1
+            frames = sum(int(o["world"].frame.sum()) for o in outs)
+            bar.show(f"{label} seed {seed}  {frames / seconds:.0f} frames/s")
+        cat = {k: np.concatenate([o[k] for o in outs]) for k in
+               ("coverage", "frames", "all_explored", "floors_reached")}
+        rows.append(report.summarize_multifloor(label, cat["coverage"], np.tile(n_floors, len(seeds)),
+                                                cat["frames"], cat["all_explored"], cat["floors_reached"]))
+        per_building[label] = [{"seed": s, "building": j, "floors": int(n_floors[j]),
+                                "coverage": o["coverage"][j, :n_floors[j]].tolist(),
+                                "frames": int(o["frames"][j]), "all_explored": bool(o["all_explored"][j]),
+                                "floors_reached": int(o["floors_reached"][j]),
+                                "path_length": float(o["path_length"][j])}
+                               for s, o in zip(seeds, outs) for j in range(B)]
+        speed.append({"method": label, "batch": B, "compile_s": compile_s, "seconds": seconds,
+                      "frames_per_s": frames / seconds})
+        pictures += [(label, j, jax.tree.map(lambda x: x[j], outs[0]["topology"]),
+                      jax.tree.map(lambda x: x[j], outs[0]["world"])) for j in range(min(a.video, B))]
+    bar.close()
+
+    out = a.out or os.path.join("runs", "eval-multifloor-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    table = report.markdown3(rows)
+    report.write_text(os.path.join(out, "table3.md"), table)
+    report.write_text(os.path.join(out, "table3.csv"), report.csv3_text(rows))
+    cells, floor_z = np.asarray(batch.cells), np.asarray(batch.floor_z)
+    tol = mfw.fst.config.floor_tol_m
+    for label, j, t, w in pictures:
+        box = report.building_box(cells[j])
+        node = list(report.node_floors(t, floor_z[j], tol))
+        for f in range(n_floors[j]):                  # a floor never reached: its map, nothing seen
+            i = node.index(f) if f in node else None
+            here = i is not None and int(t.floor) == i
+            img = report.floor_map(cells[j, f], np.zeros_like(cells[j, f]) if i is None else t.belief[i],
+                                   box, 2, w.pose if here else None, w.goal if here else None)
+            report.write_png(os.path.join(out, f"map-{slug(label)}-{j}-floor{f}.png"),
+                             report.titled(img, [f"{label}, building {j}, floor {f}"
+                                                 + ("" if i is not None else " (not reached)")]))
+        report.write_png(os.path.join(out, f"topology-{slug(label)}-{j}.png"), report.topology_picture(
+            t, cells[j], floor_z[j], tol, f"{label}, building {j}: {int(w.frame)} frames"))
+    wall = time.perf_counter() - t_start
+    results = {"argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(),
+               "commit": commit(), "preset": preset, "split": a.split, "sensing": a.sensing,
+               "world": dataclasses.asdict(cfg), "topology": dataclasses.asdict(topo),
+               "frames_per_floor": mfw.frames_per_floor, "floors": n_floors.tolist(), "seeds": seeds,
+               "rows": rows, "buildings": per_building, "speed": speed, "wall_s": wall}
+    report.write_json(os.path.join(out, "table3.json"), results)
+    print(table, end="")
+    print(f"{len(methods) * len(seeds) * B} building episodes in {wall:.0f} s "
+          f"(compile {sum(s['compile_s'] for s in speed):.0f} s); wrote {out}/")
+    return results
+
+
 def slug(text):
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
@@ -267,6 +379,15 @@ def main(argv=None):
                     help="learned policies give their mean goal instead of sampling (as in training)")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch of floors over this many devices (0: all)")
+    mf = ap.add_argument_group("multi-floor (Table III)")
+    mf.add_argument("--multi-floor", action="store_true",
+                    help="explore buildings with every method inside the floor-stair topology")
+    mf.add_argument("--buildings", type=int, default=4, help="buildings of the split")
+    mf.add_argument("--floors-per-building", type=int, help="floors of each building (default: 2-4, drawn)")
+    mf.add_argument("--sensing", default="2d", choices=SENSING,
+                    help="the 2D raycaster, or the mjx depth camera with semantic mapping")
+    mf.add_argument("--frames-per-floor", type=int,
+                    help="frame budget per floor (default 1.5 x the world's episode_frames)")
     a = ap.parse_args(argv)
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
@@ -298,6 +419,8 @@ def main(argv=None):
          lambda world, c=c: policy_goals(c.policy, world.config.L, a.greedy)) for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
+    if a.multi_floor:
+        return multi_floor(a, argv, methods, checkpoints, over, seeds, t_start)
     datasets = [load_dataset(n, a, checkpoints) for n in ds_names]
     for ds in datasets:
         c = ds.world.config

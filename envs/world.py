@@ -208,6 +208,12 @@ class World:
         return blocked, source
 
     def frame_step(self, state, cells, key):
+        state = self.move(state, cells)
+        return dataclasses.replace(state, belief=self.sense(state.belief, cells, state.pose, key))
+
+    def move(self, state, cells):
+        """One frame of the local planner towards ``state.goal`` on ``state.belief``, the move
+        collision-checked against ``cells``; no sensing."""
         c = self.config
         blocked, source = self.plan_inputs(state)
         # unrolled: XLA fuses the frame's sweeps (1.4x faster on an H100, BENCHMARKS.md)
@@ -229,8 +235,7 @@ class World:
         bumped = state.bumped.at[br, bc].max(bump, mode="drop")
         moved = jnp.linalg.norm(pos - state.pose[:2]) * c.cell_size
         pose = jnp.concatenate([pos, yaw[None]])
-        belief = self.sense(state.belief, cells, pose, key)
-        return dataclasses.replace(state, pose=pose, belief=belief, field=field, bumped=bumped,
+        return dataclasses.replace(state, pose=pose, field=field, bumped=bumped,
                                    frame=state.frame + 1, path_length=state.path_length + moved)
 
     @staticmethod
@@ -246,16 +251,21 @@ class World:
         a = jnp.clip(action, 0.0, self.config.L - 1e-3)
         return self.local_top_left(state.pose).astype(jnp.float32) + jnp.stack([a[1], a[0]])
 
+    def aim(self, state, action):
+        """A new goal: the local map's window moves to the agent, the collision map is cleared and
+        the planner's field restarts from the goal's soft source."""
+        state = dataclasses.replace(state, goal=self.goal_from_action(state, action),
+                                    window=self.local_top_left(state.pose),
+                                    bumped=jnp.zeros_like(state.bumped))
+        blocked, source = self.plan_inputs(state)
+        return dataclasses.replace(state, field=jnp.where(blocked, planner.BIG, source))
+
     def step(self, key, state, action, params):
         c = self.config
         k_frames, k_reset = jax.random.split(key)
-        goal = self.goal_from_action(state, action)
-        d_fg = frontier.goal_frontier_distance(state.belief, goal, c.d_max)
+        state = self.aim(state, action)
+        d_fg = frontier.goal_frontier_distance(state.belief, state.goal, c.d_max)
         r_f = frontier.frontier_reward(d_fg, c.d_min, c.d_max)
-        state = dataclasses.replace(state, goal=goal, window=self.local_top_left(state.pose),
-                                    bumped=jnp.zeros_like(state.bumped))
-        blocked, source = self.plan_inputs(state)
-        state = dataclasses.replace(state, field=jnp.where(blocked, planner.BIG, source))
         cells = params.floors.cells[state.floor_id]
 
         def body(s, k):

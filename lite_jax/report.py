@@ -16,6 +16,7 @@ from envs import floor as fl
 from envs.render import render_state
 from envs.sensor import EXPLORED
 from lite_jax.checkpoint import atomic_write
+from lite_jax.topology import STATES
 
 METRICS = ("CR", "CA", "APL", "SR")
 HEADERS = {"CR": "CR↑", "CA": "CA (m²)↑", "APL": "APL (m)↑", "SR": "SR↑"}
@@ -163,6 +164,15 @@ def write_png(path, img):
 
 # ----------------------------------------------------------------------------- videos
 
+def building_box(cells, margin=4):
+    """(r0, r1, c0, c1): the rows and columns of a map (or of a stack of maps) inside the
+    building, with ``margin`` cells around."""
+    inside = np.any((np.asarray(cells) & fl.OUTSIDE) == 0, axis=tuple(range(np.ndim(cells) - 2)))
+    rows, cols = np.nonzero(inside)
+    return (max(rows.min() - margin, 0), min(rows.max() + margin + 1, inside.shape[0]),
+            max(cols.min() - margin, 0), min(cols.max() + margin + 1, inside.shape[1]))
+
+
 def episode_video(cells, snaps, ends, title, frames_per_goal, size=480):
     """Frames (BGR images) of one recorded episode, one per decision up to its end: the true map,
     explored space, frontiers, the next goal, agent and trail (envs.render), cropped to the
@@ -174,9 +184,7 @@ def episode_video(cells, snaps, ends, title, frames_per_goal, size=480):
     """
     font = cv2.FONT_HERSHEY_SIMPLEX
     cells = np.asarray(cells)
-    rows, cols = np.nonzero((cells & fl.OUTSIDE) == 0)
-    r0, c0 = max(rows.min() - 4, 0), max(cols.min() - 4, 0)
-    r1, c1 = min(rows.max() + 5, cells.shape[0]), min(cols.max() + 5, cells.shape[1])
+    r0, r1, c0, c1 = building_box(cells)
     scale = max(1, size // max(r1 - r0, c1 - c0))
     off = np.array([r0, c0], np.float64)
     explorable = max(int(((cells & fl.EXPLORABLE) > 0).sum()), 1)
@@ -211,3 +219,157 @@ def write_gif(path, frames, ms_per_frame=250, hold_ms=1500):
     if not ok:
         raise OSError(f"{path}: could not encode the GIF")
     atomic_write(path, lambda f: f.write(buf.tobytes()))
+
+
+# ----------------------------------------------------------------------------- Table III
+
+def summarize_multifloor(method, coverage, n_floors, frames, all_explored, floors_reached):
+    """A Table III row from per-building results: ``coverage`` [E, F] (CR of each floor; floors
+    >= ``n_floors`` [E] are padding), ``frames`` [E] until AllExplored (or the budget),
+    ``all_explored`` [E] and ``floors_reached`` [E]. CR is the mean (and population std) over
+    every floor of every building, ``CR_floor<f>`` over the buildings with a floor f; Steps the
+    mean frames; SR the share of buildings where AllExplored came with every floor reached."""
+    cov, n = np.asarray(coverage, np.float64), np.asarray(n_floors)
+    real = np.arange(cov.shape[1])[None] < n[:, None]
+    steps = np.asarray(frames, np.float64)
+    done = np.asarray(all_explored, bool) & (np.asarray(floors_reached) == n)
+    row = {"method": method, "buildings": int(len(n)), "floors": int(real.sum()),
+           "CR": float(cov[real].mean()), "CR_std": float(cov[real].std()),
+           "Steps": float(steps.mean()), "Steps_std": float(steps.std()), "SR": float(done.mean()),
+           "floors_reached": float((np.asarray(floors_reached) / n).mean())}
+    for f in range(cov.shape[1]):
+        row[f"CR_floor{f}"] = float(cov[real[:, f], f].mean()) if real[:, f].any() else None
+    return row
+
+
+def _floor_columns(rows):
+    return sorted({k for r in rows for k in r if k.startswith("CR_floor")}, key=lambda k: int(k[8:]))
+
+
+def markdown3(rows):
+    """Table III: a row per method, CR and Steps (mean ± std), SR, the share of floors reached
+    and the mean CR of each floor (floor 0 is the ground floor); best CR, Steps and SR in bold."""
+    floors = _floor_columns(rows)
+    head = ["Method", "CR↑", "Steps↓", "SR↑", "floors reached"] + [f"CR floor {k[8:]}" for k in floors]
+    top = {"CR": max(round(r["CR"], 3) for r in rows), "Steps": min(round(r["Steps"]) for r in rows),
+           "SR": max(round(r["SR"], 3) for r in rows)}
+
+    def entry(r, k, text):
+        best = round(r[k]) == top[k] if k == "Steps" else round(r[k], 3) == top[k]
+        return f"**{text}**" if best else text
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["method"], entry(r, "CR", f"{r['CR']:.3f}") + f"(±{r['CR_std']:.3f})",
+                 entry(r, "Steps", f"{r['Steps']:.0f}") + f"(±{r['Steps_std']:.0f})",
+                 entry(r, "SR", f"{r['SR']:.3f}"), f"{r['floors_reached']:.3f}"]
+        cells += ["–" if r.get(k) is None else f"{r[k]:.3f}" for k in floors]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def csv3_text(rows):
+    """Table III's rows as CSV, numbers at full precision (empty: no building has that floor)."""
+    fields = ["method", "buildings", "floors", "CR", "CR_std", "Steps", "Steps_std", "SR",
+              "floors_reached"] + _floor_columns(rows)
+    out = io.StringIO()
+    w = csv.DictWriter(out, fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows({k: "" if r.get(k) is None else r[k] for k in fields} for r in rows)
+    return out.getvalue()
+
+
+# ----------------------------------------------------------------------------- multi-floor maps
+
+_EDGE_OPEN, _EDGE_VISITED, _EDGE_UNREACHABLE = (0, 140, 255), (0, 160, 0), (0, 0, 220)
+
+
+def titled(img, lines, width=None):
+    """``img`` under lines of text (BGR, white background)."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    width = max([width or 0, img.shape[1]] + [cv2.getTextSize(t, font, 0.5, 1)[0][0] + 12 for t in lines])
+    out = np.full((20 * len(lines) + 6 + img.shape[0], width, 3), 255, np.uint8)
+    for i, t in enumerate(lines):
+        cv2.putText(out, t, (6, 17 + 20 * i), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    out[20 * len(lines) + 6:, :img.shape[1]] = img
+    return out
+
+
+def floor_map(cells, belief, box, scale, pose=None, goal=None):
+    """A floor's true map and final belief (envs.render), cropped to ``box`` (building_box), world
+    y up; the agent and its goal where given (global (row, col[, yaw]))."""
+    r0, r1, c0, c1 = box
+    off = np.array([r0, c0], np.float64)
+    p = np.array([-1e4, -1e4, 0.0]) if pose is None else \
+        np.concatenate([np.asarray(pose)[:2] - off, np.asarray(pose)[2:3]])   # no agent: off the picture
+    return np.ascontiguousarray(render_state(np.asarray(cells)[r0:r1, c0:c1], np.asarray(belief)[r0:r1, c0:c1],
+                                             p, None if goal is None else np.asarray(goal) - off, scale))
+
+
+def node_floors(topo, floor_z, tol):
+    """The building floor of each topology node (-1: none at its height, or not seen)."""
+    d = np.abs(np.asarray(topo.z)[:, None] - np.asarray(floor_z)[None])
+    return np.where(np.asarray(topo.seen) & (d.min(1) <= tol), d.argmin(1), -1)
+
+
+def topology_picture(topo, cells, floor_z, tol, title, width=400):
+    """The final floor-stair topology: a box per floor node (its map on the floor's true map,
+    higher floors above, labelled with the floor, z, CR and done), a bracket on the right per stair
+    edge between the nodes it joins (green visited, red unreachable, orange open; a stub when
+    not traversed), each stair's fitted rectangle outlined on its nodes. ``topo``: one numpy
+    Topology; ``cells`` [F, M, M]; ``floor_z`` [F]."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cells = np.asarray(cells)
+    node_floor = node_floors(topo, floor_z, tol)
+    nodes = sorted(np.nonzero(node_floor >= 0)[0], key=lambda i: -float(topo.z[i]))
+    box = building_box(cells)
+    r0, r1, c0, c1 = box
+    scale = max(1, width // max(r1 - r0, c1 - c0))
+    valid = np.nonzero(np.asarray(topo.valid))[0]
+    colour = {int(k): _EDGE_UNREACHABLE if topo.unreachable[k] else _EDGE_VISITED if topo.visited[k]
+              else _EDGE_OPEN for k in valid}
+    tiles, anchor = [], {}
+    for i in nodes:
+        f = int(node_floor[i])
+        here = int(topo.floor) == i
+        img = floor_map(cells[f], topo.belief[i], box, scale, np.asarray(topo.pose)[[0, 1, 3]] if here else None)
+        for k in valid:
+            if i not in (int(topo.floor_a[k]), int(topo.floor_b[k])):
+                continue
+            c, a = np.asarray(topo.centre[k], np.float64), np.asarray(topo.axis[k], np.float64)
+            n = np.array([-a[1], a[0]])
+            corners = [c + sa * float(topo.half_len[k]) * a + sn * float(topo.half_wid[k]) * n
+                       for sa, sn in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+            px = np.array([[(q[1] - c0) * scale, (r1 - q[0]) * scale] for q in corners], np.int32)
+            cv2.polylines(img, [px], True, colour[int(k)], 2, cv2.LINE_AA)
+            cv2.putText(img, f"e{k}", tuple(px.min(0) - [0, 4]), font, 0.45, colour[int(k)], 1, cv2.LINE_AA)
+        explorable = (cells[f] & fl.EXPLORABLE) > 0
+        cr = (((np.asarray(topo.belief[i]) & EXPLORED) > 0) & explorable).sum() / max(explorable.sum(), 1)
+        tile = titled(img, [f"floor {f}  z={float(topo.z[i]):.1f} m  CR {cr:.3f}"
+                             + ("  done" if topo.done[i] else "") + ("  (agent)" if here else "")])
+        tiles.append(tile)
+    w = max(t.shape[1] for t in tiles) if tiles else width
+    gap, margin = 16, 40 + 24 * len(valid)
+    y, pieces = 0, []
+    for i, t in zip(nodes, tiles):
+        anchor[i] = y + t.shape[0] // 2
+        y += t.shape[0] + gap
+        pieces.append(t)
+    canvas = np.full((max(y, 1), w + margin, 3), 255, np.uint8)
+    y = 0
+    for t in pieces:
+        canvas[y:y + t.shape[0], :t.shape[1]] = t
+        y += t.shape[0] + gap
+    for j, k in enumerate(valid):
+        a, b = int(topo.floor_a[k]), int(topo.floor_b[k])
+        if a not in anchor:
+            continue
+        x = w + 16 + 24 * j
+        ya = anchor[a]
+        yb = anchor[b] if b in anchor else ya - 30
+        cv2.line(canvas, (w, ya), (x, ya), colour[int(k)], 2)
+        cv2.line(canvas, (x, ya), (x, yb), colour[int(k)], 2)
+        cv2.line(canvas, (w, yb) if b in anchor else (x, yb), (x, yb), colour[int(k)], 2)
+        cv2.putText(canvas, f"e{k}" if b in anchor else f"e{k}?", (x - 8, (ya + yb) // 2), font, 0.45,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    return titled(canvas, [title, f"final state {STATES[int(topo.state)]}; stairs: green visited, "
+                                   "red unreachable, orange open"])

@@ -1,0 +1,292 @@
+"""Multi-floor exploration: the 2D world's explorer and planner inside the floor-stair topology
+(paper V-C), in the 3D buildings of ``envs.building``.
+
+  mfw = MultiFloorWorld(WorldConfig(...), sensing="2d")        # or "depth" with model=...
+  state = mfw.reset(key, building)                             # building: jnp arrays
+  obs = mfw.observe(state)                                     # the 2D world's Observation
+  state = mfw.step(key, state, action, building)               # one decision (25 frames)
+
+The state holds the 2D world's EnvState for the agent on its current floor (its belief is that
+floor node's map, ``topo.belief[topo.floor]``, with the frame just sensed), the 3D pose
+(x, y, z, yaw) and the building's floor under the agent (``envs.building.step_pose``), and the
+Topology. One frame (``frame_step``):
+  1. the 2D local planner moves the agent on the current floor's map (``planning_belief``): the
+     floor's stair cells are obstacles to it but those of the stair it heads for in GoingToStair
+     and OnStair, and in OnStair the stair's centre line out to the OnStair goal is free too (the
+     map of the floor being left shows the stair's far end closed); heading for a stair, the
+     planner's field is kept from one decision to the next;
+  2. step_pose gives z and the floor (it switches at the stair's midpoint);
+  3. the sensor maps the frame: "2d" the 2D raycaster on the floor's true cells, the STAIR cells it
+     sees being the stairs detected (a ground-truth detector); "depth" the mjx depth camera and
+     semantic mapping (``envs.semantic_map``, heights from the agent's ground z) with the stair
+     label (ground truth too);
+  4. FloorStairTopology.update takes the frame (``perceive``, the part a robot runtime shares);
+     when the FSM enters GoingToStair, OnStair or AllExplored the switcher's goal is taken at once.
+On decisions (``step``) the 2D explorer's goal goes through ``FloorStairTopology.choose_goal``.
+An episode stops at AllExplored or after ``frames_per_floor`` x the building's floors; a stopped
+state no longer changes. Nothing assumes a batch: ``jax.vmap`` over buildings for simulation,
+called as it is for one robot. ``run_building_episodes`` runs a batch of buildings in one
+compiled ``lax.scan``.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import sensor
+from envs.building import STAIR, building_boxes, generate_building, mjx_scene, step_pose
+from envs.floor import EXPLORABLE
+from envs.procedural import floor_key
+from envs.pytree import pytree_dataclass, replace
+from envs.sensor import EXPLORED, OBSTACLE
+from envs.world import EnvState, World, WorldConfig
+from lite_jax.topology import (EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, FloorStairTopology,
+                               Rect, Topology, TopologyConfig, edge_rects,
+                               inside_rectangle, local_action)
+
+SENSING = ("2d", "depth")
+
+
+@pytree_dataclass
+class MultiFloorState:
+    world: EnvState          # the 2D world on the current floor (belief: its node's map | this frame)
+    topo: Topology
+    pose: jnp.ndarray        # float32 [4] (x, y, z, yaw): metres, z up
+    floor: jnp.ndarray       # int32 the building's floor under the agent (step_pose)
+    budget: jnp.ndarray      # int32 frames allowed
+    done_frame: jnp.ndarray  # int32 frame at which AllExplored was reached (-1: not yet)
+    done: jnp.ndarray        # bool AllExplored or the budget: the episode has stopped
+
+
+class MultiFloorWorld:
+    """The 2D world (``world_config``) on each floor, the topology (``topology_config``; default:
+    the world's M, cell size and success coverage, ``floor_budget`` = the world's episode) and a
+    sensor (``sensing`` "2d" or "depth"; depth needs ``model``, the mjx Model of
+    ``envs.depth.scene_model`` shared by the buildings' scenes, and images of ``depth_hw`` pixels
+    at ``camera_height`` m). ``frames_per_floor``: the frame budget per floor of a building
+    (default 1.5 x the world's episode)."""
+
+    def __init__(self, world_config=WorldConfig(), topology_config=None, sensing="2d", *,
+                 frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=0.88):
+        wc = world_config
+        tc = topology_config or TopologyConfig(M=wc.M, cell_size=wc.cell_size,
+                                               success_coverage=wc.success_coverage,
+                                               floor_budget=wc.episode_frames)
+        if sensing not in SENSING:
+            raise ValueError(f"MultiFloorWorld: sensing is {sensing!r}; expected one of {SENSING}")
+        if sensing == "depth" and model is None:
+            raise ValueError("MultiFloorWorld: sensing='depth' needs model (envs.depth.scene_model)")
+        if (tc.M, tc.cell_size) != (wc.M, wc.cell_size):
+            raise ValueError(f"MultiFloorWorld: topology M={tc.M}, cell_size={tc.cell_size} differ "
+                             f"from the world's M={wc.M}, cell_size={wc.cell_size}")
+        self.world, self.fst, self.sensing, self.model = World(wc), FloorStairTopology(tc), sensing, model
+        self.frames_per_floor = frames_per_floor or (3 * wc.episode_frames) // 2
+        self.depth_hw, self.camera_height = depth_hw, camera_height
+
+    @property
+    def config(self):
+        return self.world.config
+
+    # --- the pieces of a frame ----------------------------------------------------------------
+    def planning_belief(self, topo, belief):
+        """The map the planner plans on: the current floor's stair cells are obstacles (the 2D
+        explorer explores the floor; stairs are the topology's) except, in GoingToStair and OnStair,
+        those of the stair it heads for (its rectangle grown by match_margin), and in OnStair the
+        stair's centre line out to its goal is free as well."""
+        c = self.fst.config
+        M = belief.shape[-1]
+        on = topo.state == ON_STAIR
+        k = jnp.where(on, topo.stair, jnp.where(topo.state == GOING_TO_STAIR, topo.target, -1))
+        stair = jax.tree.map(lambda a: a[jnp.maximum(k, 0)], edge_rects(topo))
+        line = Rect(stair.centre, stair.axis, stair.half_len + c.beyond_stair, stair.half_wid, stair.cells)
+        rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
+        stairs = topo.stair_map[jnp.maximum(topo.floor, 0)]
+        mine = (k >= 0) & inside_rectangle(rc, stair, c.match_margin)
+        free = (stairs & mine) | (on & (k >= 0) & inside_rectangle(rc, line, 0.0))
+        belief = jnp.where(stairs, belief | jnp.uint8(OBSTACLE), belief)
+        return jnp.where(free, belief & ~jnp.uint8(OBSTACLE), belief)
+
+    def sense(self, building, scene, floor, rc_pose, pose, key):
+        """(this frame's map uint8 [M, M], stair cells seen bool [M, M]) on ``floor`` at
+        ``rc_pose`` (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
+        c = self.config
+        empty = jnp.zeros((c.M, c.M), jnp.uint8)
+        if self.sensing == "2d":
+            cells = building.cells[floor]
+            m = self.world.sense(empty, cells, rc_pose, key)
+            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0)
+        from envs import depth, semantic_map
+        kw = dict(hfov_deg=c.hfov_deg, range_m=c.range_m, camera_height=self.camera_height)
+        d, label = depth.depth_camera(self.model, scene, pose, height=self.depth_hw[0],
+                                      width=self.depth_hw[1], **kw)
+        points, hit = semantic_map.depth_to_points(d, pose, **kw)
+        m, stair = semantic_map.update_floor_map(
+            empty, jnp.zeros((c.M, c.M), bool), depth.camera_frame(pose, self.camera_height)[0],
+            points, hit, label, floor_z=pose[2], origin=building.origin, resolution=c.cell_size,
+            max_dist=c.range_m / math.cos(math.radians(c.hfov_deg) / 2))
+        return sensor.mark_visited(m, rc_pose), stair
+
+    def coverage(self, topo, frame_map, z, cells):
+        """The current floor node's explored ratio of ``cells``' explorable area with this frame,
+        where z is at that node's height (else -1: the node and the floor may differ)."""
+        f = jnp.maximum(topo.floor, 0)
+        on_node = (topo.floor >= 0) & (jnp.abs(z - topo.z[f]) <= self.fst.config.floor_tol_m)
+        explorable = (cells & EXPLORABLE) > 0
+        seen = ((topo.belief[f] | frame_map) & EXPLORED) > 0
+        cr = jnp.sum(seen & explorable) / jnp.maximum(jnp.sum(explorable), 1)
+        return jnp.where(on_node, cr, -1.0)
+
+    def _aim(self, ws, topo, goal):
+        """The 2D world heads for the global goal (row, col), planning on planning_belief. In
+        GoingToStair and OnStair the same goal, with the agent still in the middle half of the
+        planning window, keeps the window and the planner's field: the field of a far goal (a
+        stair round a detour) takes longer than a decision to reach the agent, and restarting it
+        every decision would leave the agent waiting where it is."""
+        L = self.config.L
+        plan = replace(ws, belief=self.planning_belief(topo, ws.belief))
+        new = self.world.aim(plan, local_action(goal, ws.pose, L))
+        keep = ((topo.state == GOING_TO_STAIR) | (topo.state == ON_STAIR)) \
+            & jnp.all(new.goal == ws.goal) & jnp.all(jnp.abs(ws.pose[:2] - ws.window - L / 2) <= L / 4)
+        return replace(new, belief=ws.belief, window=jnp.where(keep, ws.window, new.window),
+                       field=jnp.where(keep, ws.field, new.field))
+
+    def perceive(self, state, frame_map, stair_obs, coverage=-1.0):
+        """The topology takes a sensed frame (at ``state.pose``, ``state.world.pose``): maps, FSM,
+        the current floor's map, and the switcher's goal at once on entering GoingToStair,
+        OnStair or AllExplored; the episode stops at AllExplored or the budget."""
+        topo0, ws = state.topo, state.world
+        pose = jnp.stack([ws.pose[0], ws.pose[1], state.pose[2], ws.pose[2]])
+        topo = self.fst.update(topo0, pose, frame_map, stair_obs, coverage)
+        ws = replace(ws, belief=topo.belief[jnp.maximum(topo.floor, 0)] | frame_map)
+        goal, stop = self.fst.choose_goal(topo, ws.goal)
+        switch = (topo.state != topo0.state) & (topo.state != EXPLORING_FLOOR)
+        ws = jax.lax.cond(switch, lambda w: self._aim(w, topo, goal), lambda w: w, ws)
+        done_frame = jnp.where(stop & (state.done_frame < 0), ws.frame, state.done_frame)
+        return replace(state, world=ws, topo=topo, done_frame=done_frame,
+                       done=stop | (ws.frame >= state.budget))
+
+    def _sense_and_perceive(self, state, building, scene, key):
+        res = building.resolution
+        x = building.origin[0] + state.world.pose[1] * res
+        y = building.origin[1] + state.world.pose[0] * res
+        pose, floor = step_pose(building, state.floor, x, y, state.world.pose[2])
+        frame_map, stair_obs = self.sense(building, scene, floor, state.world.pose, pose, key)
+        cov = self.coverage(state.topo, frame_map, pose[2], building.cells[floor])
+        return self.perceive(replace(state, pose=pose, floor=floor), frame_map, stair_obs, cov)
+
+    # --- the API ------------------------------------------------------------------------------
+    def reset(self, key, building, scene=None):
+        """The agent at its start floor's start cell, a random yaw, its first frame sensed."""
+        c = self.config
+        k_yaw, k_sense = jax.random.split(key)
+        f = jnp.asarray(building.start_floor, jnp.int32)
+        start = building.starts[f].astype(jnp.float32) + 0.5
+        yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
+        rc_pose = jnp.concatenate([start, yaw[None]])
+        P = self.world.P
+        ws = EnvState(floor_id=jnp.int32(0), pose=rc_pose, belief=jnp.zeros((c.M, c.M), jnp.uint8),
+                      field=jnp.zeros((P, P), jnp.float32), bumped=jnp.zeros((P, P), bool),
+                      window=self.world.local_top_left(rc_pose), goal=start, frame=jnp.int32(0),
+                      path_length=jnp.float32(0), explored=jnp.int32(0), covered=jnp.int32(0))
+        state = MultiFloorState(
+            world=ws, topo=self.fst.init(), pose=jnp.zeros(4, jnp.float32), floor=f,
+            budget=(self.frames_per_floor * building.n_floors).astype(jnp.int32),
+            done_frame=jnp.int32(-1), done=jnp.bool_(False))
+        return self._sense_and_perceive(state, building, scene, k_sense)
+
+    def observe(self, state):
+        """The 2D world's observation of the current floor (what the 2D explorer sees)."""
+        return self.world.observe(state.world)
+
+    def decide(self, state, action):
+        """The policy switcher on a decision: the 2D explorer's local goal ``action`` (x, y) in
+        ExploringFloor, the topology's goal otherwise."""
+        explorer_goal = self.world.goal_from_action(state.world, action)
+        goal, _ = self.fst.choose_goal(state.topo, explorer_goal)
+        return jax.lax.cond(state.done, lambda s: s,
+                            lambda s: replace(s, world=self._aim(s.world, s.topo, goal)), state)
+
+    def frame_step(self, state, building, key, scene=None):
+        """One frame: plan and move on the current floor, z and floor, sense, the topology."""
+        def frame(state):
+            ws = state.world
+            plan = replace(ws, belief=self.planning_belief(state.topo, ws.belief))
+            moved = replace(self.world.move(plan, building.cells[state.floor]), belief=ws.belief)
+            return self._sense_and_perceive(replace(state, world=moved), building, scene, key)
+        return jax.lax.cond(state.done, lambda s: s, frame, state)
+
+    def step(self, key, state, action, building, scene=None):
+        """One decision: ``decide`` then ``frames_per_goal`` frames."""
+        state = self.decide(state, action)
+
+        def body(s, k):
+            return self.frame_step(s, building, k, scene), None
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, self.config.frames_per_goal))
+        return state
+
+
+# --- metrics and batches ------------------------------------------------------------------------
+def floor_coverage(topo, building, floor_tol_m):
+    """CR of each of the building's floors [F]: explored explorable cells of the node mapped at its
+    height (within ``floor_tol_m``) over its explorable cells; 0 for a floor never reached."""
+    match = topo.seen[:, None] & (jnp.abs(topo.z[:, None] - building.floor_z[None, :]) <= floor_tol_m)
+    node = jnp.argmax(match, axis=0)
+    explored = ((topo.belief[node] & EXPLORED) > 0) & jnp.any(match, axis=0)[:, None, None]
+    explorable = (building.cells & EXPLORABLE) > 0
+    return jnp.sum(explored & explorable, (1, 2)) / jnp.maximum(jnp.sum(explorable, (1, 2)), 1)
+
+
+def run_building_episodes(mfw, buildings, choose_goal, key, max_frames=None, scenes=None):
+    """One episode in each building of a batch (``envs.building.stack_buildings``, jnp arrays),
+    goals from ``choose_goal(key, obs) -> [B, 2]`` local goals (any 2D explorer), all in one
+    ``lax.scan`` over decisions of ``frames_per_goal`` frames, up to ``max_frames`` (default:
+    frames_per_floor x the batch's floors). Returns per building: ``coverage`` [B, F] (CR of each
+    floor, ``floor_coverage``), ``frames`` until AllExplored (or the frames run), ``all_explored``,
+    ``path_length`` (m), ``floors_reached``, the final ``topology`` and ``world`` states, and the
+    FSM ``state``, ``floor`` and ``frame`` after every decision [T, B]."""
+    B, F, M = buildings.cells.shape[:3]
+    if M != mfw.config.M or F > mfw.fst.config.F:
+        raise ValueError(f"run_building_episodes: buildings of {F} floors of {M} x {M} cells; the world "
+                         f"takes M={mfw.config.M} and the topology at most F={mfw.fst.config.F} floors")
+    fpg = mfw.config.frames_per_goal
+    T = -(-(max_frames or mfw.frames_per_floor * F) // fpg)
+    k_reset, key = jax.random.split(key)
+    state = jax.vmap(mfw.reset)(jax.random.split(k_reset, B), buildings, scenes)
+
+    def decision(state, k):
+        k_goal, k_env = jax.random.split(k)
+        action = choose_goal(k_goal, jax.vmap(mfw.observe)(state))
+        return jax.vmap(mfw.step)(jax.random.split(k_env, B), state, action, buildings, scenes)
+
+    def body(state, k):   # once every episode has stopped, the decisions left cost nothing
+        state = jax.lax.cond(jnp.all(state.done), lambda s, k: s, decision, state, k)
+        return state, {"state": state.topo.state, "floor": state.floor, "frame": state.world.frame}
+
+    state, trace = jax.lax.scan(body, state, jax.random.split(key, T))
+    cov = jax.vmap(floor_coverage, (0, 0, None))(state.topo, buildings, mfw.fst.config.floor_tol_m)
+    reached = jax.vmap(lambda t, b: jnp.sum(jnp.any(
+        t.seen[:, None] & (jnp.abs(t.z[:, None] - b.floor_z[None]) <= mfw.fst.config.floor_tol_m), 0)))
+    return {"coverage": cov, "frames": jnp.where(state.done_frame >= 0, state.done_frame, state.world.frame),
+            "all_explored": state.done_frame >= 0, "path_length": state.world.path_length,
+            "floors_reached": reached(state.topo, buildings), "topology": state.topo,
+            "world": state.world, "trace": trace}
+
+
+def building_key(split, index, preset="small"):
+    """PRNG key of building ``index`` of ``split`` ("train", "val", "test"): disjoint by
+    construction (``envs.procedural.floor_key`` of the name "building-<preset>")."""
+    return floor_key(f"building-{preset}", split, index)
+
+
+def generate_buildings(split, start, count, n_floors=None, preset="small", M=None):
+    """Buildings ``start`` .. ``start + count - 1`` of a split (numpy, unpadded)."""
+    return [generate_building(building_key(split, i, preset), n_floors, preset, M)
+            for i in range(start, start + count)]
+
+
+def depth_scenes(buildings):
+    """(mujoco MjModel, SceneArrays stacked [B]) of buildings padded to one geom count."""
+    G = max(len(building_boxes(b)[3]) for b in buildings)
+    scenes = [mjx_scene(b, G) for b in buildings]
+    return scenes[0][0], jax.tree.map(lambda *x: np.stack(x), *[s for _, s in scenes])

@@ -1,0 +1,232 @@
+"""Multi-floor exploration (envs/multifloor.py): its kernels against numpy references, a two-floor
+building explored end to end, depth sensing, vmap against single runs, and eval.py --multi-floor."""
+import csv
+import json
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eval as ev
+from envs import depth
+from envs.building import STAIR, stack_buildings, stair_ends
+from envs.floor import EXPLORABLE, NAVIGABLE
+from envs.multifloor import (MultiFloorWorld, depth_scenes, floor_coverage, generate_buildings,
+                             run_building_episodes)
+from envs.pytree import replace
+from envs.sensor import EXPLORED, OBSTACLE, VISITED
+from envs.world import WorldConfig
+from lite_jax import report
+from lite_jax import topology as T
+from lite_jax.explorers import nearest_frontier
+
+WORLD = WorldConfig(L=240, M=240, episode_frames=500)   # eval.py's MULTI_FLOOR_WORLD
+MFW = MultiFloorWorld(WORLD)
+
+
+@pytest.fixture(scope="module")
+def buildings():
+    """Two-floor small buildings of the val split (numpy)."""
+    return generate_buildings("val", 0, 2, n_floors=2)
+
+
+def as_jnp(tree):
+    return jax.tree.map(jnp.asarray, tree)
+
+
+# --- kernels against numpy references ------------------------------------------------------------
+def planning_belief_np(topo, belief, margin, beyond):
+    """The floor's stair cells are obstacles except those of the stair headed for (GoingToStair:
+    the target, OnStair: the stair) within its rectangle grown by ``margin``; in OnStair its
+    rectangle lengthened by ``beyond`` at both ends is free too. Also returns the cells within
+    1e-3 of those rectangles' borders (float32 against float64 may differ there)."""
+    M = belief.shape[0]
+    state = int(topo.state)
+    k = int(topo.stair) if state == T.ON_STAIR else int(topo.target) if state == T.GOING_TO_STAIR else -1
+    stairs = np.asarray(topo.stair_map)[max(int(topo.floor), 0)]
+    out = np.where(stairs, belief | np.uint8(OBSTACLE), belief)
+    near = np.zeros((M, M), bool)
+    if k < 0:
+        return out, near
+    c, a = np.asarray(topo.centre[k], np.float64), np.asarray(topo.axis[k], np.float64)
+    r, cc = np.mgrid[:M, :M] + 0.5
+    along = np.abs((r - c[0]) * a[0] + (cc - c[1]) * a[1])
+    across = np.abs(-(r - c[0]) * a[1] + (cc - c[1]) * a[0])
+    hl, hw = float(topo.half_len[k]), float(topo.half_wid[k])
+    free = stairs & (along <= hl + margin) & (across <= hw + margin)
+    near = (np.abs(along - hl - margin) < 1e-3) | (np.abs(across - hw - margin) < 1e-3)
+    if state == T.ON_STAIR:
+        free |= (along <= hl + beyond) & (across <= hw)
+        near |= (np.abs(along - hl - beyond) < 1e-3) | (np.abs(across - hw) < 1e-3)
+    return np.where(free, out & ~np.uint8(OBSTACLE), out), near
+
+
+def random_topology(rng, M, F=3, S=4):
+    t = MFW.fst.init() if M == WORLD.M else T.FloorStairTopology(T.TopologyConfig(F=F, S=S, M=M)).init()
+    ax = rng.normal(size=(t.axis.shape[0], 2))
+    return replace(
+        t, state=jnp.int32(rng.integers(0, 4)), floor=jnp.int32(rng.integers(-1, t.seen.shape[0])),
+        stair=jnp.int32(rng.integers(-1, t.valid.shape[0])),
+        target=jnp.int32(rng.integers(-1, t.valid.shape[0])),
+        stair_map=jnp.asarray(rng.random(t.stair_map.shape) < 0.1),
+        centre=jnp.asarray(rng.uniform(0, M, t.centre.shape), jnp.float32),
+        axis=jnp.asarray(ax / np.linalg.norm(ax, axis=1, keepdims=True), jnp.float32),
+        half_len=jnp.asarray(rng.uniform(2, M / 3, t.half_len.shape), jnp.float32),
+        half_wid=jnp.asarray(rng.uniform(1, M / 8, t.half_wid.shape), jnp.float32))
+
+
+def test_planning_belief_matches_numpy():
+    rng = np.random.default_rng(0)
+    M, c = WORLD.M, MFW.fst.config
+    plan = jax.jit(MFW.planning_belief)
+    seen = set()
+    for _ in range(24):
+        t = random_topology(rng, M)
+        belief = rng.choice(np.array([0, 1, 3, 5], np.uint8), (M, M))
+        got = np.asarray(plan(t, jnp.asarray(belief)))
+        want, near = planning_belief_np(t, belief, c.match_margin, c.beyond_stair)
+        np.testing.assert_array_equal(got[~near], want[~near])
+        seen.add((int(t.state), bool((got < belief).any()), bool((got > belief).any())))
+    # stairs blocked in every state; some freed (and the centre line cleared) heading for a stair
+    assert {(T.ON_STAIR, True, True), (T.GOING_TO_STAIR, True, True), (T.EXPLORING_FLOOR, False, True)} <= seen
+
+
+def floor_coverage_np(topo, cells, floor_z, tol):
+    out = []
+    for f in range(cells.shape[0]):
+        nodes = [i for i in range(len(topo.seen)) if topo.seen[i] and abs(topo.z[i] - floor_z[f]) <= tol]
+        explorable = (cells[f] & EXPLORABLE) > 0
+        seen = (topo.belief[nodes[0]] & EXPLORED) > 0 if nodes else np.zeros_like(explorable)
+        out.append((seen & explorable).sum() / max(explorable.sum(), 1))
+    return np.array(out)
+
+
+def test_floor_coverage_matches_numpy(buildings):
+    rng = np.random.default_rng(1)
+    b = buildings[0]
+    cover = jax.jit(floor_coverage, static_argnums=2)
+    for _ in range(6):
+        t = MFW.fst.init()
+        F = t.seen.shape[0]
+        t = replace(t, seen=jnp.asarray(rng.random(F) < 0.7),
+                    z=jnp.asarray(rng.choice([0.0, 0.2, 1.0, 3.0, 3.4, 6.0], F), jnp.float32),
+                    belief=jnp.asarray(rng.choice(np.array([0, 1, 3, 5], np.uint8), t.belief.shape)))
+        got = cover(t, as_jnp(b), 0.5)
+        want = floor_coverage_np(jax.tree.map(np.asarray, t), b.cells, b.floor_z, 0.5)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+# --- end to end ----------------------------------------------------------------------------------
+def test_two_floor_building_explored_end_to_end(buildings):
+    """Nearest Frontier inside the topology, 2D sensing: both floors, then AllExplored.
+
+    The threshold: on small single floors Nearest Frontier reaches CR 0.97 in 500 frames (Table I
+    on CPU); here a floor is also left at T_thre = 250 frames without a new cell, and the stair's
+    walled-off end and its closed ring are pockets a frontier explorer may leave, so 0.8."""
+    b = buildings[1]
+    batch = as_jnp(stack_buildings([b]))
+    run = jax.jit(lambda k, bb: run_building_episodes(MFW, bb, nearest_frontier(MFW.world), k))
+    out = jax.device_get(run(jax.random.PRNGKey(0), batch))
+    trace, topo = out["trace"], jax.tree.map(lambda x: x[0], out["topology"])
+    floors = trace["floor"][:, 0]
+    assert bool(out["all_explored"][0]) and int(out["floors_reached"][0]) == 2
+    assert set(floors) == {0, 1} and floors[0] == b.start_floor          # it changed floors
+    assert T.ON_STAIR in set(trace["state"][:, 0]) and trace["state"][-1, 0] == T.ALL_EXPLORED
+    assert np.all(out["coverage"][0] > 0.8), out["coverage"]
+    k = int(np.argmax(topo.visited))
+    assert topo.visited[k] and {int(topo.floor_a[k]), int(topo.floor_b[k])} == {0, 1}  # the edge
+    assert int(out["frames"][0]) < MFW.frames_per_floor * 2                     # before the budget
+    # the agent stands where it fits, on the floor step_pose says; the maps hold no false obstacle
+    w = jax.tree.map(lambda x: x[0], out["world"])
+    f = int(floors[-1])
+    assert b.cells[f][int(w.pose[0]), int(w.pose[1])] & NAVIGABLE
+    node_floor = report.node_floors(topo, b.floor_z, MFW.fst.config.floor_tol_m)
+    for i, fl in enumerate(node_floor):
+        if fl >= 0:
+            obst = (np.asarray(topo.belief[i]) & OBSTACLE) > 0
+            assert np.all((b.cells[fl][obst] & 3) > 0)                # OCCUPIED | OUTSIDE
+            assert np.all(b.cells[fl][(np.asarray(topo.belief[i]) & VISITED) > 0] & NAVIGABLE)
+
+
+def test_depth_sensing_maps_the_floor_and_a_stair(buildings):
+    b = buildings[0]
+    m, scenes = depth_scenes([b])
+    scene = jax.tree.map(lambda x: jnp.asarray(x[0]), scenes)
+    mfw = MultiFloorWorld(WORLD, sensing="depth", model=depth.scene_model(m), depth_hw=(24, 32))
+    bj = as_jnp(b)
+    lo = int(b.stair_floors[0, 0])
+    ax = b.stair_axis[0]
+    x, y = stair_ends(b)[0][0] - 0.6 * ax                          # before the entrance, facing it
+    s = jax.jit(mfw.reset)(jax.random.PRNGKey(0), bj, scene)
+    rc = np.array([y / 0.05, x / 0.05, np.arctan2(ax[1], ax[0])], np.float32)
+    s = replace(s, floor=jnp.int32(lo), topo=mfw.fst.init(),
+                world=replace(s.world, pose=jnp.asarray(rc), belief=jnp.zeros_like(s.world.belief)))
+    s = jax.jit(mfw.decide)(s, jnp.array([WORLD.L / 2 + 10 * ax[0], WORLD.L / 2 + 10 * ax[1]]))
+    frame = jax.jit(lambda s, k: mfw.frame_step(s, bj, k, scene))
+    for k in jax.random.split(jax.random.PRNGKey(1), 3):
+        s = frame(s, k)
+    belief, stairs = np.asarray(s.topo.belief[0]), np.asarray(s.topo.stair_map[0])
+    assert ((belief & EXPLORED) > 0).sum() > 200 and ((belief & OBSTACLE) > 0).sum() > 0
+    assert stairs.sum() > 0 and np.mean(b.cells[lo][stairs] & STAIR > 0) > 0.9
+    assert abs(float(s.pose[2]) - b.floor_z[lo]) < 0.5 and int(s.topo.state) == T.EXPLORING_FLOOR
+
+
+def test_vmap_equals_single_runs(buildings):
+    batch = as_jnp(stack_buildings(buildings))
+    B, n = len(buildings), 3
+    keys = jax.random.split(jax.random.PRNGKey(2), B)
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (n, B, 2), minval=0, maxval=WORLD.L)
+    reset, step = jax.jit(MFW.reset), jax.jit(MFW.step)
+    sb = jax.jit(jax.vmap(MFW.reset))(keys, batch)
+    vstep = jax.jit(jax.vmap(MFW.step))
+    singles = [reset(keys[i], jax.tree.map(lambda x: x[i], batch)) for i in range(B)]
+    for t in range(n):
+        ks = jax.random.split(jax.random.PRNGKey(10 + t), B)
+        sb = vstep(ks, sb, actions[t], batch)
+        singles = [step(ks[i], singles[i], actions[t, i], jax.tree.map(lambda x: x[i], batch))
+                   for i in range(B)]
+    for i in range(B):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x[i], y, atol=1e-4), sb, singles[i])
+    assert int(sb.world.frame[0]) == n * WORLD.frames_per_goal
+    assert not np.array_equal(sb.world.belief[0], sb.world.belief[1])
+
+
+# --- reports and the CLI -------------------------------------------------------------------------
+def test_table3_rows_and_markdown():
+    cov = np.array([[0.9, 0.7, 0.0], [1.0, 0.5, 0.6]])
+    a = report.summarize_multifloor("A", cov, [2, 3], [100, 300], [True, True], [2, 2])
+    assert a["CR"] == pytest.approx(np.mean([0.9, 0.7, 1.0, 0.5, 0.6]))
+    assert (a["CR_floor0"], a["CR_floor1"], a["CR_floor2"]) == pytest.approx((0.95, 0.6, 0.6))
+    assert (a["Steps"], a["SR"], a["floors"]) == (200.0, 0.5, 5)        # building 1 missed a floor
+    b = report.summarize_multifloor("B", cov[:, :2] * 0.5, [2, 2], [150, 150], [True, False], [2, 2])
+    assert b["CR_floor1"] == pytest.approx(0.3) and "CR_floor2" not in b
+    lines = report.markdown3([a, b]).splitlines()
+    assert lines[0] == "| Method | CR↑ | Steps↓ | SR↑ | floors reached | CR floor 0 | CR floor 1 | CR floor 2 |"
+    assert lines[2].startswith("| A | **0.740**(±0.185) | 200(±100) | **0.500** |")
+    assert lines[3].startswith("| B | 0.388(±0.096) | **150**(±0) | **0.500** |") and lines[3].endswith("| – |")
+
+
+def test_cli_multi_floor_writes_every_output(tmp_path):
+    out = tmp_path / "run"
+    res = ev.main(["--multi-floor", "--buildings", "1", "--floors-per-building", "2", "--split", "val",
+                   "--methods", "random,nearest_frontier", "--frames-per-floor", "50",
+                   "--set", "L=120", "--video", "1", "--out", str(out)])
+    assert [(r["method"], r["buildings"], r["floors"]) for r in res["rows"]] == \
+        [("Random goals", 1, 2), ("Nearest Frontier", 1, 2)]
+    files = {p.name for p in out.iterdir()}
+    assert files == {"table3.md", "table3.csv", "table3.json"} | {
+        f"{k}-{m}-0{f}.png" for m in ("random-goals", "nearest-frontier")
+        for k, f in (("map", "-floor0"), ("map", "-floor1"), ("topology", ""))}
+    saved = json.loads((out / "table3.json").read_text())
+    assert saved["rows"] == res["rows"] and saved["world"]["L"] == 120 and saved["frames_per_floor"] == 50
+    assert all(b["frames"] <= 100 for m in saved["buildings"].values() for b in m)
+    with open(out / "table3.csv") as f:
+        assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
+    assert "| Nearest Frontier |" in (out / "table3.md").read_text()
+    for name in files - {"table3.md", "table3.csv", "table3.json"}:
+        img = cv2.imread(str(out / name))
+        assert img is not None and min(img.shape[:2]) > 50, name
+    with pytest.raises(SystemExit, match="--rows is not used with --multi-floor"):
+        ev.main(["--multi-floor", "--methods", "random", "--rows", str(tmp_path / "b.md")])
