@@ -52,13 +52,18 @@ print("ok", rewards[:3], rewards[-3:])
 """
 
 
-def test_sharded_update_equals_single_device_and_trains():
+def on_four_devices(code):
+    """Run ``code`` in a fresh interpreter with 4 virtual CPU devices; it prints "ok" when done."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", CHECK], env=env, cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
                        text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     assert "ok" in r.stdout
+
+
+def test_sharded_update_equals_single_device_and_trains():
+    on_four_devices(CHECK)
 
 
 EVAL = r"""
@@ -84,9 +89,4 @@ print("ok", np.asarray(cr[-1]))
 
 
 def test_sharded_evaluation_equals_single_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", EVAL], env=env, cwd=ROOT, capture_output=True,
-                       text=True, timeout=900)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
-    assert "ok" in r.stdout
+    on_four_devices(EVAL)
