@@ -13,17 +13,30 @@ How a stair shows in the 2D floor maps (both floors it joins):
     lower floor and only at the exit on the upper floor. On the upper floor the rectangle is the
     stairwell opening (a hole in the slab, filled by the steps below): the ring is its railing,
     so the opening is entered only from the exit, onto the stair;
-  * a landing in front of the opening is free and in the floor's NAVIGABLE component.
+  * a landing ``LANDING`` cells (1.0 m) deep and as wide as the ring is cleared in front of the
+    open end, inside the building;
+  * round the rest of the ring (both long sides and the closed end) a band ``SIDE`` cells
+    (0.8 m) deep is either cleared or, line by line where the building's outline (or another
+    stair's wall) comes within it, walled up to there: a passage beside a stair is at least
+    0.8 m wide, or there is none. No free cell touches OUTSIDE (a wall stays between).
 The agent's floor index switches at a stair's midpoint (``step_pose``), where the map it plans
 on changes from the lower floor's (exit end closed) to the upper floor's (exit end open).
 
 Generation is numpy (not in the training loop): floors come from ``envs.procedural``, each
-shifted so the building outlines share a centre; a stair's footprint (stair, ring and both
-landings) is placed where both floors are inside the building, carved into both maps, and kept
-only if both floors' navigable spaces stay one component (at most 8% cut off) that reaches the
-stair. NAVIGABLE and EXPLORABLE are then recomputed with ``envs.floor``.
+shifted so the building outlines share a centre; a stair's footprint (stair, ring, landings and
+bands) is placed where its core (stair, ring and the open end's landing) is inside the building
+on both floors and off the other stairs' footprints (bands may overlap bands), leaving a middle
+floor room for the stair up from it; it is carved into both maps (``_carve``) and kept only if,
+on both floors, every stair's landing there is in one component of the local planner's c-space
+(``envs.world``: 0.1 m planner cells, obstacles dilated by the agent's radius rounded up to
+planner cells, 4-connected) on every alignment of the planning window, together with the floor's
+start, and the navigable space stays one component (at most 8% cut off). A place that fails is
+redrawn (``tries`` per direction), then the upper floor, then the whole set of floors
+(``attempts``), then FloorError. NAVIGABLE and EXPLORABLE are then recomputed with
+``envs.floor``.
 """
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +48,7 @@ from envs.floor import (AGENT_RADIUS, BLOCKED, CELL_SIZE, EXPLORABLE, NAVIGABLE,
                         navigable_and_explorable)
 from envs.procedural import PRESETS, generate_floor
 from envs.pytree import pytree_dataclass
+from envs.world import WorldConfig
 
 STAIR = 16            # cell flag: a stair's footprint (free, NAVIGABLE on both floors it joins)
 FLOOR_HEIGHT = 3.0    # m between floors
@@ -42,10 +56,12 @@ RISER = 0.17          # m, nominal step height (the count is rounded to fit the 
 TREAD = 0.25          # m per step along the run: 18 steps make a 4.5 m stair
 STAIR_WIDTH = (1.0, 1.3)  # m
 RING = 3              # cells of wall around a stair (0.15 m)
-LANDING = 12          # cells of free landing in front of a stair's opening (0.6 m)
+LANDING = 20          # cells clear in front of each short side (1.0 m): the open end's landing
+SIDE = 16             # cells beside each long side (0.8 m): a passage this wide or none
 SLAB = 0.1            # m, floor slab thickness (mesh only)
 BANK = 16             # procedural floors drawn per attempt (one shape: one compile)
 CUT_OFF = 0.08        # largest fraction of a floor's navigable space a stair may cut off
+PLAN_STRIDE = WorldConfig.plan_stride  # the local planner's cell, in map cells
 
 
 @pytree_dataclass
@@ -170,22 +186,72 @@ def _shift(cells, start, dr, dc):
 
 def _footprint(length, width):
     """Codes of a stair's footprint in its own frame [along, across], entrance at along = 0."""
-    A, W = 2 * (LANDING + RING) + length, width + 2 * RING
-    code = np.zeros((A, W), np.uint8)                  # 0: left as it is
-    a0 = LANDING + RING                                # first stair row
-    code[LANDING:A - LANDING, :] = 2                   # ring (a wall on both floors)
-    code[a0:a0 + length, RING:RING + width] = 1        # the stair
-    code[LANDING:a0, RING:RING + width] = 3            # entrance opening (open on the lower floor)
-    code[a0 + length:A - LANDING, RING:RING + width] = 4  # exit opening (open on the upper floor)
-    code[:LANDING, RING:RING + width] = 5              # landing on the lower floor
-    code[A - LANDING:, RING:RING + width] = 6          # landing on the upper floor
+    A, W = 2 * (LANDING + RING) + length, width + 2 * (RING + SIDE)
+    code = np.zeros((A, W), np.uint8)
+    a0, w0, w1 = LANDING + RING, SIDE + RING, SIDE + RING + width   # the stair's first row, columns
+    code[:, :SIDE], code[:, W - SIDE:] = 7, 8          # side bands (their corners too)
+    code[:LANDING, SIDE:W - SIDE] = 5                  # entrance end: landing below, band above
+    code[A - LANDING:, SIDE:W - SIDE] = 6              # exit end: band below, landing above
+    code[LANDING:A - LANDING, SIDE:W - SIDE] = 2       # ring (a wall on both floors)
+    code[a0:a0 + length, w0:w1] = 1                    # the stair
+    code[LANDING:a0, w0:w1] = 3                        # entrance opening (open on the lower floor)
+    code[a0 + length:A - LANDING, w0:w1] = 4           # exit opening (open on the upper floor)
     return code
 
 
 _ORIENT = {(1, 0): lambda c: c.T, (-1, 0): lambda c: c[::-1].T,
            (0, 1): lambda c: c, (0, -1): lambda c: c[::-1]}   # axis (x, y) -> frame [row, col]
+_UNORIENT = {(1, 0): lambda g: g.T, (-1, 0): lambda g: g.T[::-1],
+             (0, 1): lambda g: g, (0, -1): lambda g: g[::-1]}  # the inverse (numpy views)
 _FREE = {0: (1, 3, 5), 1: (1, 4, 6)}                   # codes carved free on the lower / upper floor
 _WALL = {0: (2, 4), 1: (2, 3)}
+_LANDING = {0: 5, 1: 6}                                # the open end's landing
+_INSIDE = {0: (1, 2, 3, 4, 5), 1: (1, 2, 3, 4, 6)}     # codes that must lie inside the building
+
+
+def _band_lines(a, side):
+    """The lines of a stair's bands in ``a`` (its cells in the stair's frame with a 1-cell margin,
+    [A + 2, W + 2]) on the lower (``side`` 0) or upper floor, as views [lines, SIDE + 1]: each row
+    runs out from the ring across a long side, or along the axis past the closed end; its last
+    cell lies just past the band."""
+    A, W = a.shape[0] - 2, a.shape[1] - 2
+    across = slice(SIDE + 1, W - SIDE + 1)             # the ring's columns
+    closed = (a[A - LANDING + 1:A - LANDING + SIDE + 2, across],   # the exit end, below
+              a[LANDING:LANDING - SIDE - 1:-1, across])[side]      # the entrance end, above
+    return a[1:A + 1, SIDE::-1], a[1:A + 1, W - SIDE + 1:], closed.T
+
+
+def _carve(ext, code, side, locked):
+    """Carve one floor's part of a stair footprint, in place: ``ext`` is the floor's cells under
+    the footprint in the stair's frame [along, across] with a 1-cell margin (a view, [A + 2, W + 2];
+    the margin is read, never written), ``side`` 0 for the lower floor, 1 for the upper, and
+    ``locked`` (bool, same shape) the cells of other stairs' footprints, never written.
+
+    The stair, the open end's opening and its landing are cleared, the ring and the closed end's
+    opening become wall. Each band round the ring (both long sides and the closed end, SIDE deep)
+    is handled line by line out from the ring: a line that meets OUTSIDE, or a blocked cell of
+    another stair's footprint, within the band or just past it is walled up to there (the ring
+    flush with the outline or with the other stair's wall), any other line is cleared. So every
+    passage left beside the ring is at least SIDE cells wide. Last, a free cell touching OUTSIDE
+    becomes wall, as in the procedural floors (a wall always separates the inside from the
+    outside)."""
+    A, W = code.shape
+    win, lock = ext[1:-1, 1:-1], locked[1:-1, 1:-1]
+    win[np.isin(code, _FREE[side])] &= ~np.uint8(OCCUPIED)
+    win[np.isin(code, _WALL[side])] |= OCCUPIED
+    win[code == 1] |= STAIR
+    for band, held in zip(_band_lines(ext, side), _band_lines(locked, side)):
+        stop = ((band & OUTSIDE) > 0) | (held & ((band & BLOCKED) > 0))
+        k = np.where(stop.any(1), stop.argmax(1), -1)[:, None]
+        i = np.arange(SIDE + 1)[None, :]
+        band[(i < k) & ~held] |= OCCUPIED
+        band[(k < 0) & (i < SIDE) & ~held] &= ~np.uint8(OCCUPIED)
+    out = (ext & OUTSIDE) > 0
+    near = np.zeros((A, W), bool)
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            near |= out[dr:A + dr, dc:W + dc]
+    win[near & ~lock & ((win & BLOCKED) == 0)] |= OCCUPIED
 
 
 def _component(cells, seed, radius_cells):
@@ -196,53 +262,131 @@ def _component(cells, seed, radius_cells):
     return nav, exp, 1.0 - nav.sum() / max(cspace.sum(), 1)
 
 
+def plan_cspace(blocked, stride, offsets, shift=(0, 0)):
+    """bool [ceil(M / stride)] ** 2: the cells the local planner (``envs.world``) may use, on a
+    grid of ``stride`` x ``stride`` map cells shifted by ``shift`` cells (the planning window's
+    alignment: its top-left cell mod stride): ``blocked`` max-pooled, dilated by ``offsets``
+    (the agent's disk in planner cells) and inverted. The planner's field moves between
+    4-neighbours, so its reachable sets are this mask's 4-connected components."""
+    M0, M1 = blocked.shape
+    pad = ((shift[0], -(M0 + shift[0]) % stride), (shift[1], -(M1 + shift[1]) % stride))
+    b = np.pad(blocked, pad, constant_values=True)
+    pooled = b.reshape(b.shape[0] // stride, stride, b.shape[1] // stride, stride).any(axis=(1, 3))
+    return ~_shift_any(pooled, offsets)
+
+
+def plan_offsets(agent_radius=AGENT_RADIUS, stride=PLAN_STRIDE, resolution=CELL_SIZE):
+    """The planner's disk: the agent's radius rounded up to whole planner cells (as ``World``)."""
+    return disk_offsets(math.ceil(agent_radius / (resolution * stride)))
+
+
+def _coarse_reach(cells, seed, points, stride, offsets):
+    """Whether the cells ``points`` (row, col) are connected to each other in the local planner's
+    c-space (``plan_cspace``; every STAIR cell blocked) on every window alignment, and whether
+    the agent at ``seed`` reaches them too (the planner frees the agent's own planner cell and
+    its 8 neighbours): (points ok, seed ok)."""
+    blocked = (cells & (BLOCKED | STAIR)) > 0
+    seed_ok = True
+    near = np.ones((5, 5), bool)
+    near[[0, 0, -1, -1], [0, -1, 0, -1]] = False       # 3 x 3 cells and their 4-neighbours
+    for shift in np.ndindex(stride, stride):
+        labels, _ = ndimage.label(plan_cspace(blocked, stride, offsets, shift))
+        q = lambda p: ((p[0] + shift[0]) // stride, (p[1] + shift[1]) // stride)
+        comp = {int(labels[q(p)]) for p in points}
+        if len(comp) != 1 or 0 in comp:
+            return False, False
+        r, c = q(seed)
+        around = np.pad(labels, 2)[r:r + 5, c:c + 5]
+        seed_ok &= bool(np.any(around[near] == comp.pop()))
+    return True, seed_ok
+
+
 def _clear_windows(bad, h, w):
     """bool [M - h + 1, M - w + 1]: top-left cells of h x w windows with no ``bad`` cell."""
     ii = np.pad(np.cumsum(np.cumsum(bad, 0), 1), ((1, 0), (1, 0)))
     return (ii[h:, w:] - ii[:-h, w:] - ii[h:, :-w] + ii[:-h, :-w]) == 0
 
 
-def _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved, radius_cells, tries):
-    """Carve one stair between floors lo and lo + 1 into a copy of ``cells``: (cells, per-floor
-    seeds, per-floor cells that must stay navigable, stair rect, footprint rect), or None if no
-    place keeps the floors whole and every stair reachable (``must``: floor -> cells so far)."""
-    code = _ORIENT[axis](_footprint(length, width))
+def _windows(cells, core_res, box_res, code, side):
+    """bool [M - h + 1, M - w + 1]: top-left cells where the footprint ``code`` [h, w] (oriented)
+    fits on a floor as its lower (``side`` 0) or upper floor: the core (codes ``_INSIDE``) with a
+    1-cell margin inside the building and off the earlier footprints ``box_res``, the whole
+    footprint with a 1-cell margin off the earlier cores ``core_res``."""
     h, w = code.shape
-    ok = None
-    for side, f in ((0, lo), (1, lo + 1)):             # each floor needs its part of the footprint
-        part = ~np.isin(code, (0, (6, 5)[side]))
-        rr, cc = np.nonzero(part)
-        bad = np.pad(((cells[f] & OUTSIDE) > 0) | reserved[f], 1, constant_values=True)
-        win = _clear_windows(bad, rr.max() - rr.min() + 3, cc.max() - cc.min() + 3)
-        win = win[rr.min():, cc.min():][:cells.shape[1] - h + 1, :cells.shape[2] - w + 1]
-        ok = win if ok is None else ok & win
+    ok = True
+    for part, bad in ((np.isin(code, _INSIDE[side]), ((cells & OUTSIDE) > 0) | box_res),
+                      (code > 0, core_res)):
+        rr, cc = np.nonzero(part)                     # its bounding box and a 1-cell margin
+        win = _clear_windows(np.pad(bad, 1, constant_values=True),
+                             rr.max() - rr.min() + 3, cc.max() - cc.min() + 3)
+        ok = ok & win[rr.min():, cc.min():][:cells.shape[0] - h + 1, :cells.shape[1] - w + 1]
+    return ok
+
+
+def _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved, radius_cells, tries,
+                 stride=PLAN_STRIDE, offsets=None, room_above=None):
+    """Carve one stair between floors lo and lo + 1 into a copy of ``cells``: (cells, per-floor
+    (seed, landings that must stay reachable), stair rect, (r0, c0, oriented footprint codes)), or
+    None if none of ``tries`` places keeps the floors whole and every stair reachable (``must``:
+    floor -> the landings of the stairs placed so far; ``reserved``: (core, box) bool [F, M, M],
+    the earlier stairs' cores, see below, and whole footprints).
+
+    A place needs, on each floor, the core (stair, ring and the open end's landing, with a 1-cell
+    margin) inside the building and off the earlier footprints, and the whole footprint off the
+    earlier cores: bands may overlap bands. After carving (``_carve``), on both floors: every
+    landing there (this stair's and the earlier ones') is in one component of the local
+    planner's c-space on every window alignment (``_coarse_reach``); the floor's seed reaches it
+    too, else the new landing becomes the seed; and the NAVIGABLE component of the seed holds the
+    landings and this stair's middle and cuts off at most CUT_OFF of the free space the agent fits
+    in. With ``room_above`` (frame codes of the next stair up, at its widest), the upper floor must
+    still have a place for it as its lower floor (else a middle floor often has room for one
+    stair only, and the building is redrawn)."""
+    offsets = plan_offsets(radius_cells * CELL_SIZE, stride) if offsets is None else offsets
+    core_res, box_res = reserved
+    frame = _footprint(length, width)
+    code = _ORIENT[axis](frame)
+    h, w = code.shape
+    ok = _windows(cells[lo], core_res[lo], box_res[lo], code, 0) \
+        & _windows(cells[lo + 1], core_res[lo + 1], box_res[lo + 1], code, 1)
     pr, pc = np.nonzero(ok)
     for k in rng.permutation(pr.size)[:tries]:
         r0, c0 = pr[k], pc[k]
         new, out = cells.copy(), {}
         for side, f in ((0, lo), (1, lo + 1)):
-            win = new[f, r0:r0 + h, c0:c0 + w]
-            win[np.isin(code, _FREE[side])] &= ~np.uint8(OCCUPIED)
-            win[np.isin(code, _WALL[side])] |= OCCUPIED
-            win[code == 1] |= STAIR
-            land = tuple(np.argwhere(code == (5, 6)[side]).mean(0).astype(int) + (r0, c0))
+            padded = np.pad(new[f], 1, constant_values=OUTSIDE)
+            locked = np.pad(box_res[f], 1)
+            view = lambda a: _UNORIENT[axis](a[r0:r0 + h + 2, c0:c0 + w + 2])
+            _carve(view(padded), frame, side, view(locked))
+            new[f] = padded[1:-1, 1:-1]
+            land = tuple(np.argwhere(code == _LANDING[side]).mean(0).astype(int) + (r0, c0))
             mid = tuple(np.argwhere(code == 1).mean(0).astype(int) + (r0, c0))
+            landings = must.get(f, []) + [land]
             sr, sc = seeds[f]
             keep = (new[f, sr, sc] & BLOCKED) == 0 and not (r0 <= sr < r0 + h and c0 <= sc < c0 + w)
-            seed = (sr, sc) if keep else land
-            nav, _, lost = _component(new[f], seed, radius_cells)
-            targets = must.get(f, []) + [land, mid]
-            if lost > CUT_OFF or not all(nav[t] for t in targets):
+            reach, seed_reaches = _coarse_reach(new[f], (sr, sc), landings, stride, offsets)
+            if not reach:
                 break
-            out[f] = (np.asarray(seed, np.int32), targets)
+            seed = (sr, sc) if keep and seed_reaches else land
+            nav, _, lost = _component(new[f], seed, radius_cells)
+            if lost > CUT_OFF or not all(nav[t] for t in landings + [mid]):
+                break
+            out[f] = (np.asarray(seed, np.int32), landings)
         else:
+            if room_above is not None:                 # the floor above can still take a stair up
+                core, box = core_res[lo + 1].copy(), box_res[lo + 1].copy()
+                core[r0:r0 + h, c0:c0 + w] |= np.isin(code, _INSIDE[1])
+                box[r0:r0 + h, c0:c0 + w] = True
+                if not any(_windows(new[lo + 1], core, box, _ORIENT[a](room_above), 0).any()
+                           for a in _ORIENT):
+                    continue
             rr, cc = np.nonzero(code == 1)
             return new, out, (r0 + rr.min(), r0 + rr.max() + 1, c0 + cc.min(), c0 + cc.max() + 1), \
-                (r0, r0 + h, c0, c0 + w)
+                (r0, c0, code)
     return None
 
 
-def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries):
+def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries, stride,
+                  offsets):
     """One attempt: (cells, seeds, stairs), or None if a pair of floors found no stair place."""
     keys = jax.random.split(jax.random.PRNGKey(int(rng.integers(2**31))), BANK)
     bank = _floors(keys, preset, M)
@@ -258,9 +402,10 @@ def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, t
     cells = np.stack([f[0] for f in floors])
     seeds = {i: f[1] for i, f in enumerate(floors)}
     must = {}
-    reserved = np.zeros((F, M, M), bool)
+    reserved = np.zeros((2, F, M, M), bool)          # the stairs' cores, their whole footprints
     n_steps = max(1, int(round(floor_height / RISER)))
     length = int(round(n_steps * TREAD / CELL_SIZE))
+    room_above = _footprint(length, int(round(STAIR_WIDTH[1] / CELL_SIZE)))
     stairs, spare = [], F
     for lo in range(F - 1):
         for k in range(2 if rng.random() < p_two_stairs else 1):
@@ -270,7 +415,8 @@ def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, t
                 for a in rng.permutation(len(_ORIENT)):
                     axis = list(_ORIENT)[a]
                     got = _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved,
-                                       radius_cells, tries)
+                                       radius_cells, tries, stride, offsets,
+                                       room_above if lo + 2 < F else None)
                     if got is not None:
                         break
                 if got is not None or k > 0:           # a second stair is optional
@@ -280,10 +426,13 @@ def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, t
                 (cells[lo + 1], seeds[lo + 1]), spare = take(spare), spare + 1  # another upper floor
             if got is None:
                 continue
-            cells, out, (r0, r1, c0_, c1), (br0, br1, bc0, bc1) = got
+            cells, out, (r0, r1, c0_, c1), (br0, bc0, code) = got
             for f, (seed, targets) in out.items():
                 seeds[f], must[f] = seed, targets
-            reserved[lo:lo + 2, br0:br1, bc0:bc1] = True
+            for side in (0, 1):
+                box = (lo + side, slice(br0, br0 + code.shape[0]), slice(bc0, bc0 + code.shape[1]))
+                reserved[0][box] |= np.isin(code, _INSIDE[side])
+                reserved[1][box] = True
             along_y = axis[1] != 0
             stairs.append(dict(x=(c0_ + c1) / 2 * CELL_SIZE, y=(r0 + r1) / 2 * CELL_SIZE, axis=axis,
                                length=((r1 - r0) if along_y else (c1 - c0_)) * CELL_SIZE,
@@ -303,7 +452,8 @@ def _stair_fields(stairs):
 
 def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
                       floor_height=FLOOR_HEIGHT, p_two_stairs=0.3, p_start_above=0.35,
-                      agent_radius=AGENT_RADIUS, tries=12, attempts=8) -> Building:
+                      agent_radius=AGENT_RADIUS, plan_stride=PLAN_STRIDE, tries=12,
+                      attempts=8) -> Building:
     """A procedural building (numpy arrays), deterministic in ``key_or_seed`` (int or PRNG key).
 
     ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan on an M x M
@@ -311,7 +461,8 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     probability ``p_two_stairs``; with probability ``p_start_above`` the agent starts on a floor
     above the ground floor, so a stair goes down from its start floor. A floor pair where no
     stair fits (``tries`` places per direction) swaps the upper floor for a fresh one; after
-    ``attempts`` fresh sets of floors, FloorError.
+    ``attempts`` fresh sets of floors, FloorError. Every stair end is reachable by the local
+    planner of cells ``plan_stride`` x 0.05 m for an agent of ``agent_radius`` (module docstring).
     """
     rng = _rng(key_or_seed)
     M = M or PRESETS[preset].default_M
@@ -319,8 +470,10 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     if not 1 <= F <= BANK // 2:
         raise FloorError(f"generate_building: n_floors is {F}; expected 1 to {BANK // 2}")
     radius_cells = agent_radius / CELL_SIZE
+    offsets = plan_offsets(agent_radius, plan_stride)
     for _ in range(attempts):
-        got = _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries)
+        got = _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries,
+                            plan_stride, offsets)
         if got is not None:
             break
     else:

@@ -8,22 +8,30 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from envs import depth, semantic_map
+from envs import depth, planner, semantic_map
 from envs.building import (LABEL_STAIR, STAIR, building_boxes, export_building,
                            generate_building, height_at, make_building, mjx_scene, stack_buildings,
                            stair_ends, stair_mask, step_pose, world_to_cell)
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
                         navigable_and_explorable)
 from envs.mesh_import import load_building_mesh
+from envs.multifloor import building_key
 from envs.sensor import EXPLORED, OBSTACLE
+from envs.world import World, WorldConfig
 
 SEEDS = range(8)
+HM3D = range(6, 14)   # hm3d test-split buildings: some with two stairs on a pair, some start above
 RADIUS_CELLS = 0.18 / 0.05
 
 
 @pytest.fixture(scope="module")
 def buildings():
     return [generate_building(s) for s in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def hm3d_buildings():
+    return [generate_building(building_key("test", i, "hm3d"), preset="hm3d") for i in HM3D]
 
 
 def cell_centre(b, rc):
@@ -70,11 +78,73 @@ def test_floors_are_valid_and_reach_their_stairs(buildings):
                 assert float(height_at(b, lo, *pt)) == pytest.approx(z, abs=1e-4)
 
 
-def test_variety(buildings):
-    two = [np.unique(b.stair_floors, axis=0).shape[0] < len(b.stair_on) for b in buildings]
-    down = [b.start_floor > 0 for b in buildings]
-    assert any(two) and any(down) and not all(down)
+def two_stairs(b):
+    return np.unique(b.stair_floors, axis=0).shape[0] < len(b.stair_on)
+
+
+def test_variety(buildings, hm3d_buildings):
+    # small flats rarely have room for two stairs between one pair of floors; hm3d floors do
+    for bs in (buildings, hm3d_buildings):
+        down = [b.start_floor > 0 for b in bs]
+        assert any(down) and not all(down)
+    assert any(two_stairs(b) for b in hm3d_buildings)
+    assert len({int(b.n_floors) for b in buildings + hm3d_buildings}) == 3
     assert int(generate_building(0, n_floors=2).n_floors) == 2
+
+
+def planner_components(obstacle, shift, agent=None):
+    """(labels, cell -> planner cell): the 4-connected components of the local planner's free
+    cells over a whole floor map (its own pooling and dilation, envs.world / envs.planner), its
+    cells aligned as in a planning window whose top-left cell is ``shift`` mod plan_stride; with
+    the agent at cell ``agent``, its planner cell and their 8 neighbours free, as the planner has
+    them."""
+    world = World(WorldConfig())
+    k = world.config.plan_stride
+    window = np.pad(obstacle, [(d, -(obstacle.shape[0] + d) % k) for d in shift], constant_values=True)
+    blocked = np.array(planner.coarse_blocked(jnp.asarray(window), k, world.plan_offsets))
+    q = lambda rc: tuple((np.asarray(rc) + shift) // k)
+    if agent is not None:
+        r, c = q(agent)
+        blocked[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = False
+    return ndimage.label(~blocked)[0], q
+
+
+@pytest.mark.parametrize("preset", ["small", "hm3d"])
+def test_every_stair_end_is_reachable_by_the_planner(preset, buildings, hm3d_buildings):
+    """The local planner (0.1 m cells, obstacles grown by the agent's radius, moving between
+    4-neighbours) reaches every stair end of the building from the start, on every alignment of
+    its window. On each floor, heading for a stair (its cells free, the other stairs' obstacles,
+    as envs.multifloor plans), a point 0.25 m onto its open end and one 0.6 m out on its landing
+    are in one component with the landings of the floor's other stairs (the ways in from other
+    floors) and, on the start floor, with the start."""
+    bs = buildings if preset == "small" else hm3d_buildings
+    assert any(b.start_floor > 0 for b in bs)                # stairs down from the start
+    assert preset == "small" or any(map(two_stairs, bs))      # two stairs between a pair of floors
+    for b in bs:
+        entrance, exit_ = stair_ends(b)
+        ends = {f: [] for f in range(int(b.n_floors))}       # floor -> (stair, on it, its landing)
+        for s in range(len(b.stair_on)):
+            ax, (lo, hi) = b.stair_axis[s], b.stair_floors[s]
+            at = lambda p, d: world_to_cell(b, p + d * ax)
+            ends[lo].append((s, at(entrance[s], 0.25), at(entrance[s], -0.6)))
+            ends[hi].append((s, at(exit_[s], -0.25), at(exit_[s], 0.6)))
+        for f, here in ends.items():
+            cells = b.cells[f]
+            stairs = (cells & STAIR) > 0
+            for shift in np.ndindex(2, 2):
+                for s, on, landing in here:
+                    obstacle = ((cells & BLOCKED) > 0) | (stairs & ~stair_mask(b, s))
+                    labels, q = planner_components(obstacle, shift)
+                    others = [l for t, _, l in here if t != s]   # landings of the ways in
+                    way = {labels[q(p)] for p in [on, landing] + others}
+                    assert len(way) == 1 and 0 not in way, (preset, f, s, shift, way)
+                    if f == b.start_floor:
+                        labels, q = planner_components(obstacle, shift, agent=b.starts[f])
+                        assert labels[q(b.starts[f])] == labels[q(landing)], (preset, f, s, shift)
+        reached = {int(b.start_floor)}                        # and the stairs join every floor
+        for _ in range(int(b.n_floors)):
+            reached |= {int(x) for fl in b.stair_floors if reached & set(fl.tolist()) for x in fl}
+        assert reached == set(range(int(b.n_floors)))
 
 
 def test_z_follows_the_stair(buildings):
@@ -104,7 +174,7 @@ def test_z_follows_the_stair(buildings):
 
 @pytest.mark.parametrize("ext,up", [("glb", "auto"), ("obj", "z")])
 def test_mesh_round_trip(buildings, tmp_path, ext, up):
-    b = buildings[3]                                     # two stairs from floor 0 to 1
+    b = buildings[3]                                     # four floors, three stairs
     path = export_building(b, tmp_path / f"building.{ext}")
     got = load_building_mesh(path, up=up, origin=b.origin, M=b.cells.shape[-1])
     np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.01)
@@ -127,7 +197,7 @@ def test_mesh_import_errors(buildings, tmp_path):
     with pytest.raises(FloorError, match="b.glb: up='z' contradicts"):
         load_building_mesh(path, up="z")
     mesh = trimesh.load(path, force="mesh")
-    for scale in (100.0, 0.01):
+    for scale in (1000.0, 0.01):                         # millimetres (any building > 1 m); hectometres
         mesh.copy().apply_scale(scale).export(tmp_path / "scaled.ply")
         with pytest.raises(FloorError, match="scaled.ply: .*expected metres"):
             load_building_mesh(tmp_path / "scaled.ply")
