@@ -44,17 +44,11 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import checkpoint, report
 from lite_jax.bundle import BundleError, load_bundle
-from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
+from lite_jax.explorers import BASELINES
 from lite_jax.policies import POLICIES, make_policy
-from lite_jax.rollout import policy_goals, random_goals, record_episodes
+from lite_jax.rollout import policy_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
-BASELINES = {
-    "random": ("Random goals", lambda world: random_goals(world.config.L)),
-    "nearest_frontier": ("Nearest Frontier", nearest_frontier),
-    "utility_frontier": ("Utility Frontier", utility_frontier),
-    "rh_nbv": ("RH-NBV", rh_nbv),
-}
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
                  "lite2d_no_orientation": "LITE-2D w.o. Orientation", "ans_global": "ANS Global"}
 SMALL_WORLD = WorldConfig(L=120, M=240, episode_frames=500)   # the CPU default (configs/default.yaml)

@@ -1,10 +1,12 @@
 """An RGB-free depth camera in 3D buildings via ``mjx.ray``, with the hit geom's semantic label.
 
-A pinhole camera (square pixels, horizontal FOV ``hfov_deg``, no pitch or roll) at
-``camera_height`` above the agent's ground z looks along its yaw. Pixel (v, u) has the camera-
-frame direction forward + a right + b up with a = (u + 0.5 - W/2) / f, b = -(v + 0.5 - H/2) / f,
-f = (W/2) / tan(hfov/2): the forward component is 1, so ``mjx.ray``'s distance along that vector
-is the depth along the optical axis (z-depth, as a depth camera reports it). Pixels with no hit
+A pinhole camera (no pitch or roll) at ``camera_height`` above the agent's ground z looks along
+its yaw. Its intrinsics (fx, fy, cx, cy) follow OpenCV's convention (pixel (v, u) has its centre at
+(u, v)); the simulator's camera has square pixels, a horizontal FOV ``hfov_deg`` and the principal
+point in the image centre (``hfov_intrinsics``). Pixel (v, u) has the camera-frame direction
+forward + a right + b up with a = (u - cx) / fx, b = -(v - cy) / fy: the forward component is 1,
+so ``mjx.ray``'s distance along that vector is the depth along the optical axis (z-depth, as a
+depth camera reports it). Pixels with no hit
 within ``range_m`` (z-depth) read ``inf`` and label 0. Labels are the simulator's semantic
 sensor: 1 wall, 2 floor, 3 stair (``envs.building`` geom groups + 1), 0 nothing.
 
@@ -23,15 +25,24 @@ HFOV_DEG = 79.0
 RANGE_M = 5.0
 
 
-def focal(width, hfov_deg):
-    return (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+def hfov_intrinsics(height, width, hfov_deg=HFOV_DEG):
+    """(fx, fy, cx, cy) of the simulator's camera: square pixels, horizontal FOV ``hfov_deg``."""
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return (f, f, (width - 1) / 2, (height - 1) / 2)
 
 
-def pixel_rays(height, width, hfov_deg):
-    """float32 [H, W, 3] camera-frame directions (forward = 1, right, up) of the pixel centres."""
-    f = focal(width, hfov_deg)
-    a = (jnp.arange(width) + 0.5 - width / 2) / f
-    b = -(jnp.arange(height) + 0.5 - height / 2) / f
+def ray_slopes(height, width, intrinsics):
+    """(a [W], b [H]): pixel (v, u) looks along forward + a[u] right + b[v] up."""
+    fx, fy, cx, cy = (jnp.asarray(v, jnp.float32) for v in intrinsics)
+    return (jnp.arange(width) - cx) / fx, -(jnp.arange(height) - cy) / fy
+
+
+def pixel_rays(height, width, hfov_deg=HFOV_DEG, intrinsics=None):
+    """float32 [H, W, 3] camera-frame directions (forward = 1, right, up) of the pixel centres, of
+    the camera with ``intrinsics`` (default: ``hfov_intrinsics``)."""
+    if intrinsics is None:
+        intrinsics = hfov_intrinsics(height, width, hfov_deg)
+    a, b = ray_slopes(height, width, intrinsics)
     return jnp.stack(jnp.broadcast_arrays(jnp.ones((height, width)), a[None, :], b[:, None]), -1)
 
 

@@ -28,7 +28,6 @@ state no longer changes. Nothing assumes a batch: ``jax.vmap`` over buildings fo
 called as it is for one robot. ``run_building_episodes`` runs a batch of buildings in one
 compiled ``lax.scan``.
 """
-import math
 
 import jax
 import jax.numpy as jnp
@@ -65,10 +64,12 @@ class MultiFloorWorld:
     sensor (``sensing`` "2d" or "depth"; depth needs ``model``, the mjx Model of
     ``envs.depth.scene_model`` shared by the buildings' scenes, and images of ``depth_hw`` pixels
     at ``camera_height`` m). ``frames_per_floor``: the frame budget per floor of a building
-    (default 1.5 x the world's episode)."""
+    (default 1.5 x the world's episode). ``known_coverage``: f_done may use the floor's true
+    explored ratio (simulation); False: only T_thre and the time budget, as on a robot."""
 
     def __init__(self, world_config=WorldConfig(), topology_config=None, sensing="2d", *,
-                 frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=0.88):
+                 frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=0.88,
+                 known_coverage=True):
         wc = world_config
         tc = topology_config or TopologyConfig(M=wc.M, cell_size=wc.cell_size,
                                                success_coverage=wc.success_coverage,
@@ -82,7 +83,7 @@ class MultiFloorWorld:
                              f"from the world's M={wc.M}, cell_size={wc.cell_size}")
         self.world, self.fst, self.sensing, self.model = World(wc), FloorStairTopology(tc), sensing, model
         self.frames_per_floor = frames_per_floor or (3 * wc.episode_frames) // 2
-        self.depth_hw, self.camera_height = depth_hw, camera_height
+        self.depth_hw, self.camera_height, self.known_coverage = depth_hw, camera_height, known_coverage
 
     @property
     def config(self):
@@ -108,23 +109,35 @@ class MultiFloorWorld:
         return jnp.where(free, belief & ~jnp.uint8(OBSTACLE), belief)
 
     def sense(self, building, scene, floor, rc_pose, pose, key):
-        """(this frame's map uint8 [M, M], stair cells seen bool [M, M]) on ``floor`` at
-        ``rc_pose`` (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
+        """(this frame's map uint8 [M, M], stair cells seen bool [M, M], the camera's (depth,
+        labels) [H, W] (depth sensing; [1, 1] zeros with "2d")) on ``floor`` at ``rc_pose``
+        (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
         c = self.config
         empty = jnp.zeros((c.M, c.M), jnp.uint8)
         if self.sensing == "2d":
             cells = building.cells[floor]
             m = self.world.sense(empty, cells, rc_pose, key)
-            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0)
-        from envs import depth, semantic_map
-        kw = dict(hfov_deg=c.hfov_deg, range_m=c.range_m, camera_height=self.camera_height)
+            raw = (jnp.zeros((1, 1), jnp.float32), jnp.zeros((1, 1), jnp.int32))
+            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0), raw
+        from envs import depth
         d, label = depth.depth_camera(self.model, scene, pose, height=self.depth_hw[0],
-                                      width=self.depth_hw[1], **kw)
-        points, hit = semantic_map.depth_to_points(d, pose, **kw)
-        m, stair = semantic_map.update_floor_map(
-            empty, jnp.zeros((c.M, c.M), bool), depth.camera_frame(pose, self.camera_height)[0],
-            points, hit, label, floor_z=pose[2], origin=building.origin, resolution=c.cell_size,
-            max_dist=c.range_m / math.cos(math.radians(c.hfov_deg) / 2))
+                                      width=self.depth_hw[1], hfov_deg=c.hfov_deg,
+                                      range_m=c.range_m, camera_height=self.camera_height)
+        return (*self.map_depth(d, label, pose, rc_pose, building.origin), (d, label))
+
+    def map_depth(self, depth, labels, pose, rc_pose, origin, intrinsics=None, max_dist=None):
+        """(this frame's map, stair cells seen) of a z-depth image and its stair labels (the
+        semantic sensor's, or a detector's mask as LABEL_STAIR) at ``pose`` (x, y, z, yaw) =
+        ``rc_pose`` (row, col, yaw), heights from the pose's z, the agent's cells VISITED: the
+        simulator's camera, or a robot's (``intrinsics``, lite_jax.runtime)."""
+        from envs import semantic_map
+        c = self.config
+        M = c.M
+        m, stair = semantic_map.map_frame(
+            jnp.zeros((M, M), jnp.uint8), jnp.zeros((M, M), bool), depth, labels, pose,
+            floor_z=pose[2], origin=origin, resolution=c.cell_size, intrinsics=intrinsics,
+            hfov_deg=c.hfov_deg, camera_height=self.camera_height, range_m=c.range_m,
+            max_dist=max_dist)
         return sensor.mark_visited(m, rc_pose), stair
 
     def coverage(self, topo, frame_map, z, cells):
@@ -167,33 +180,39 @@ class MultiFloorWorld:
                        done=stop | (ws.frame >= state.budget))
 
     def _sense_and_perceive(self, state, building, scene, key):
-        res = building.resolution
-        x = building.origin[0] + state.world.pose[1] * res
-        y = building.origin[1] + state.world.pose[0] * res
+        """(state, the frame as a robot records it: depth, labels, pose)."""
+        x, y = world_xy(state.world.pose, building.origin, building.resolution)
         pose, floor = step_pose(building, state.floor, x, y, state.world.pose[2])
-        frame_map, stair_obs = self.sense(building, scene, floor, state.world.pose, pose, key)
-        cov = self.coverage(state.topo, frame_map, pose[2], building.cells[floor])
-        return self.perceive(replace(state, pose=pose, floor=floor), frame_map, stair_obs, cov)
+        # the agent's cells from its world pose, as a robot's runtime has them (bit for bit)
+        ws = replace(state.world, pose=cell_pose(pose, building.origin, building.resolution))
+        frame_map, stair_obs, (d, label) = self.sense(building, scene, floor, ws.pose, pose, key)
+        cov = self.coverage(state.topo, frame_map, pose[2], building.cells[floor]) \
+            if self.known_coverage else -1.0
+        state = self.perceive(replace(state, world=ws, pose=pose, floor=floor), frame_map, stair_obs, cov)
+        return state, {"depth": d, "labels": label, "pose": pose}
 
     # --- the API ------------------------------------------------------------------------------
+    def initial_state(self, rc_pose, budget, floor=0):
+        """Before the first frame: the agent at ``rc_pose`` (row, col, yaw), ``budget`` frames."""
+        c, P = self.config, self.world.P
+        ws = EnvState(floor_id=jnp.int32(0), pose=rc_pose, belief=jnp.zeros((c.M, c.M), jnp.uint8),
+                      field=jnp.zeros((P, P), jnp.float32), bumped=jnp.zeros((P, P), bool),
+                      window=self.world.local_top_left(rc_pose), goal=rc_pose[:2], frame=jnp.int32(0),
+                      path_length=jnp.float32(0), explored=jnp.int32(0), covered=jnp.int32(0))
+        return MultiFloorState(
+            world=ws, topo=self.fst.init(), pose=jnp.zeros(4, jnp.float32),
+            floor=jnp.asarray(floor, jnp.int32), budget=jnp.asarray(budget, jnp.int32),
+            done_frame=jnp.int32(-1), done=jnp.bool_(False))
+
     def reset(self, key, building, scene=None):
         """The agent at its start floor's start cell, a random yaw, its first frame sensed."""
-        c = self.config
         k_yaw, k_sense = jax.random.split(key)
         f = jnp.asarray(building.start_floor, jnp.int32)
         start = building.starts[f].astype(jnp.float32) + 0.5
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         rc_pose = jnp.concatenate([start, yaw[None]])
-        P = self.world.P
-        ws = EnvState(floor_id=jnp.int32(0), pose=rc_pose, belief=jnp.zeros((c.M, c.M), jnp.uint8),
-                      field=jnp.zeros((P, P), jnp.float32), bumped=jnp.zeros((P, P), bool),
-                      window=self.world.local_top_left(rc_pose), goal=start, frame=jnp.int32(0),
-                      path_length=jnp.float32(0), explored=jnp.int32(0), covered=jnp.int32(0))
-        state = MultiFloorState(
-            world=ws, topo=self.fst.init(), pose=jnp.zeros(4, jnp.float32), floor=f,
-            budget=(self.frames_per_floor * building.n_floors).astype(jnp.int32),
-            done_frame=jnp.int32(-1), done=jnp.bool_(False))
-        return self._sense_and_perceive(state, building, scene, k_sense)
+        state = self.initial_state(rc_pose, self.frames_per_floor * building.n_floors, f)
+        return self._sense_and_perceive(state, building, scene, k_sense)[0]
 
     def observe(self, state):
         """The 2D world's observation of the current floor (what the 2D explorer sees)."""
@@ -209,12 +228,21 @@ class MultiFloorWorld:
 
     def frame_step(self, state, building, key, scene=None):
         """One frame: plan and move on the current floor, z and floor, sense, the topology."""
+        return self.recorded_frame_step(state, building, key, scene)[0]
+
+    def recorded_frame_step(self, state, building, key, scene=None):
+        """``frame_step`` and the frame as a robot records it (depth, labels, pose; unchanged and
+        zero depth once stopped)."""
         def frame(state):
             ws = state.world
             plan = replace(ws, belief=self.planning_belief(state.topo, ws.belief))
             moved = replace(self.world.move(plan, building.cells[state.floor]), belief=ws.belief)
             return self._sense_and_perceive(replace(state, world=moved), building, scene, key)
-        return jax.lax.cond(state.done, lambda s: s, frame, state)
+
+        def stopped(state):
+            raw = jax.eval_shape(frame, state)[1]
+            return state, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), raw)
+        return jax.lax.cond(state.done, stopped, frame, state)
 
     def step(self, key, state, action, building, scene=None):
         """One decision: ``decide`` then ``frames_per_goal`` frames."""
@@ -224,6 +252,16 @@ class MultiFloorWorld:
             return self.frame_step(s, building, k, scene), None
         state, _ = jax.lax.scan(body, state, jax.random.split(key, self.config.frames_per_goal))
         return state
+
+
+def world_xy(rc_pose, origin, resolution):
+    """World (x, y) m of a (row, col, ...) pose in cells of a map whose cell (0, 0) is at ``origin``."""
+    return origin[0] + rc_pose[1] * resolution, origin[1] + rc_pose[0] * resolution
+
+
+def cell_pose(pose, origin, resolution):
+    """(row, col, yaw) in cells of a world pose (x, y, z, yaw)."""
+    return jnp.stack([(pose[1] - origin[1]) / resolution, (pose[0] - origin[0]) / resolution, pose[3]])
 
 
 # --- metrics and batches ------------------------------------------------------------------------
@@ -271,6 +309,66 @@ def run_building_episodes(mfw, buildings, choose_goal, key, max_frames=None, sce
             "all_explored": state.done_frame >= 0, "path_length": state.world.path_length,
             "floors_reached": reached(state.topo, buildings), "topology": state.topo,
             "world": state.world, "trace": trace}
+
+
+def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed=0):
+    """One depth-sensing episode in one building, recorded as a robot would record it for the
+    deployment runtime (``lite_jax.runtime``, ``python -m lite_jax.runtime replay``): per frame
+    ``depth`` [N, H, W], ``labels``, ``pose`` [N, 4] (x, y, z, yaw), the camera's ``intrinsics``,
+    the map ``origin``, the episode's ``budget``, and the decisions taken there (``goal`` [N, 2]
+    (row, col), FSM ``state`` and topology ``floor``), up to AllExplored or ``max_frames``. The
+    explorer's key at decision n is ``fold_in(key(seed), n)``, as the runtime's; ``mfw`` should
+    have ``known_coverage=False`` (a robot has no true map). Host loop over decisions."""
+    from envs.depth import hfov_intrinsics
+    c = mfw.config
+    fpg = c.frames_per_goal
+    building, scene = jax.tree.map(jnp.asarray, (building, scene))
+    base = jax.random.key(seed)
+
+    def decide(state, n):
+        obs = jax.tree.map(lambda x: x[None], mfw.observe(state))
+        return mfw.decide(state, choose_goal(jax.random.fold_in(base, n), obs)[0])
+
+    @jax.jit
+    def first(key):
+        k_yaw, k_sense = jax.random.split(key)
+        f = jnp.asarray(building.start_floor, jnp.int32)
+        start = building.starts[f].astype(jnp.float32) + 0.5
+        yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
+        state = mfw.initial_state(jnp.concatenate([start, yaw[None]]),
+                                  mfw.frames_per_floor * building.n_floors, f)
+        state, raw = mfw._sense_and_perceive(state, building, scene, k_sense)
+        return decide(state, 0), raw
+
+    @jax.jit
+    def chunk(state, key, n):   # fpg frames, then decision n
+        def body(s, k):
+            s, raw = mfw.recorded_frame_step(s, building, k, scene)
+            return s, dict(raw, goal=s.world.goal, state=s.topo.state, floor=s.topo.floor, done=s.done)
+        state, rec = jax.lax.scan(body, state, jax.random.split(key, fpg))
+        state = decide(state, n)
+        rec["goal"] = rec["goal"].at[-1].set(state.world.goal)
+        return state, rec
+
+    k0, key = jax.random.split(key)
+    state, raw = first(k0)
+    recs = [jax.tree.map(lambda a: np.asarray(a)[None], dict(
+        raw, goal=state.world.goal, state=state.topo.state, floor=state.topo.floor, done=state.done))]
+    n, frames = 1, 1
+    limit = max_frames or int(state.budget)
+    while frames < limit and not bool(state.done):
+        state, rec = chunk(state, jax.random.fold_in(key, n), n)
+        recs.append(jax.tree.map(np.asarray, rec))
+        n, frames = n + 1, frames + fpg
+    out = {k: np.concatenate([r[k] for r in recs])[:limit] for k in recs[0]}
+    stop = np.nonzero(out.pop("done"))[0]
+    if stop.size:
+        out = {k: v[:stop[0] + 1] for k, v in out.items()}
+    H, W = out["depth"].shape[1:]
+    out.update(intrinsics=np.asarray(hfov_intrinsics(H, W, c.hfov_deg), np.float64),
+               origin=np.asarray(building.origin, np.float32), budget=np.int64(state.budget),
+               camera_height=np.float64(mfw.camera_height))
+    return out
 
 
 def building_key(split, index, preset="small"):

@@ -183,3 +183,17 @@ def rh_nbv(world, n_nodes=32, step_m=1.0, lam=0.5, n_rays=36):
         B = obs.orientation.shape[0]
         return jax.vmap(one)(jax.random.split(key, B), obs.maps)
     return choose
+
+
+def _random(world):
+    from lite_jax.rollout import random_goals
+    return random_goals(world.config.L)
+
+
+# name: (label in the tables, explorer of a World) -- eval.py's methods, the runtime's explorers
+BASELINES = {
+    "random": ("Random goals", _random),
+    "nearest_frontier": ("Nearest Frontier", nearest_frontier),
+    "utility_frontier": ("Utility Frontier", utility_frontier),
+    "rh_nbv": ("RH-NBV", rh_nbv),
+}

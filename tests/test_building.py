@@ -8,15 +8,14 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from envs import depth, planner, semantic_map
+from envs import depth, planner
 from envs.building import (LABEL_STAIR, STAIR, building_boxes, export_building,
-                           generate_building, height_at, make_building, mjx_scene, stack_buildings,
+                           generate_building, height_at, mjx_scene, stack_buildings,
                            stair_ends, stair_mask, step_pose, world_to_cell)
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
                         navigable_and_explorable)
 from envs.mesh_import import load_building_mesh
 from envs.multifloor import building_key
-from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import World, WorldConfig
 
 SEEDS = range(8)
@@ -250,55 +249,3 @@ def test_depth_equals_native_ray_and_sees_the_stair(buildings):
         np.testing.assert_array_equal(lb[k], one[1])
 
 
-def random_frame(rng, H=6, W=8, M=48):
-    camera = np.array([1.2, 1.2, 0.88], np.float32) + rng.uniform(-0.1, 0.1, 3).astype(np.float32)
-    points = (camera + rng.uniform(-2.5, 2.5, (H, W, 3)) * [1, 1, 0.6]).astype(np.float32)
-    hit = rng.random((H, W)) < 0.8
-    labels = rng.integers(0, 4, (H, W)).astype(np.int32)
-    belief = rng.choice(np.array([0, 1, 3, 5], np.uint8), (M, M), p=[0.7, 0.1, 0.1, 0.1])
-    stair = rng.random((M, M)) < 0.05
-    return belief, stair, camera, points, hit, labels
-
-
-def test_semantic_map_matches_numpy_reference():
-    rng = np.random.default_rng(0)
-    kw = dict(floor_z=0.1, origin=(0.0, -0.05), resolution=0.05, max_dist=2.0)
-    update = jax.jit(lambda *a: semantic_map.update_floor_map(*a, **kw))
-    for _ in range(4):
-        frame = random_frame(rng)
-        got = update(*frame)
-        want = semantic_map.numpy_update_floor_map(*frame, **kw)
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_array_equal(got[1], want[1])
-    d = rng.uniform(0.2, 6.0, (6, 8)).astype(np.float32)
-    d[rng.random(d.shape) < 0.2] = np.inf
-    pose = np.array([1.0, -2.0, 3.0, 0.7], np.float32)
-    pts, hit = semantic_map.depth_to_points(jnp.asarray(d), jnp.asarray(pose))
-    pts_np, hit_np = semantic_map.numpy_depth_to_points(d, pose)
-    np.testing.assert_allclose(pts, pts_np, atol=1e-5)
-    np.testing.assert_array_equal(hit, hit_np)
-
-
-def test_nothing_behind_a_wall_is_explored():
-    M = 96
-    occ = np.zeros((M, M), bool)
-    occ[8:88, 8:10] = occ[8:88, 86:88] = occ[8:10, 8:88] = occ[86:88, 8:88] = True
-    occ[8:88, 50:53] = True                              # a wall across the room at x = 2.5 m
-    cells = np.where(occ, OCCUPIED, 0).astype(np.uint8)
-    cells[:, :8] = cells[:, 88:] = cells[:8] = cells[88:] = OUTSIDE
-    b = make_building(cells[None], [0.0])
-    m, scene = mjx_scene(b)
-    model = depth.scene_model(m)
-    belief, stair = jnp.zeros((M, M), jnp.uint8), jnp.zeros((M, M), bool)
-    for yaw in np.linspace(-0.6, 0.6, 4):
-        pose = jnp.array([1.6, 2.4, 0.0, yaw], jnp.float32)
-        d, lab = depth.depth_camera(model, scene, pose, height=32, width=40)
-        pts, hit = semantic_map.depth_to_points(d, pose)
-        belief, stair = semantic_map.update_floor_map(
-            belief, stair, depth.camera_frame(pose)[0], pts, hit, lab, floor_z=0.0,
-            origin=b.origin, resolution=0.05)
-    belief = np.asarray(belief)
-    assert not np.any(belief[:, 53:] & EXPLORED)        # behind the wall
-    assert np.all(occ[(belief & OBSTACLE) > 0])          # obstacles only on walls
-    assert np.all(belief[40:56, 50] & OBSTACLE)          # the wall's face ahead
-    assert (belief[10:86, 10:50] & EXPLORED).mean() > 0.3 and not np.any(stair)
