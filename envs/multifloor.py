@@ -206,13 +206,17 @@ class MultiFloorWorld:
 
     def reset(self, key, building, scene=None):
         """The agent at its start floor's start cell, a random yaw, its first frame sensed."""
+        return self.recorded_reset(key, building, scene)[0]
+
+    def recorded_reset(self, key, building, scene=None):
+        """``reset`` and its first frame as a robot records it (``recorded_frame_step``)."""
         k_yaw, k_sense = jax.random.split(key)
         f = jnp.asarray(building.start_floor, jnp.int32)
         start = building.starts[f].astype(jnp.float32) + 0.5
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         rc_pose = jnp.concatenate([start, yaw[None]])
         state = self.initial_state(rc_pose, self.frames_per_floor * building.n_floors, f)
-        return self._sense_and_perceive(state, building, scene, k_sense)[0]
+        return self._sense_and_perceive(state, building, scene, k_sense)
 
     def observe(self, state):
         """The 2D world's observation of the current floor (what the 2D explorer sees)."""
@@ -331,13 +335,7 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
 
     @jax.jit
     def first(key):
-        k_yaw, k_sense = jax.random.split(key)
-        f = jnp.asarray(building.start_floor, jnp.int32)
-        start = building.starts[f].astype(jnp.float32) + 0.5
-        yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
-        state = mfw.initial_state(jnp.concatenate([start, yaw[None]]),
-                                  mfw.frames_per_floor * building.n_floors, f)
-        state, raw = mfw._sense_and_perceive(state, building, scene, k_sense)
+        state, raw = mfw.recorded_reset(key, building, scene)
         return decide(state, 0), raw
 
     @jax.jit

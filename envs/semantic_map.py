@@ -65,7 +65,7 @@ def max_ray_length(width, range_m=RANGE_M, *, hfov_deg=HFOV_DEG, intrinsics=None
     """Horizontal length (m) of the image's longest ray at z-depth ``range_m`` (host numbers)."""
     fx, _, cx, _ = (float(v) for v in (intrinsics if intrinsics is not None
                                        else hfov_intrinsics(1, width, hfov_deg)))
-    a = max(abs(0 - cx), abs(width - 1 - cx)) / fx
+    a = max(abs(cx), abs(width - 1 - cx)) / fx
     return range_m * math.sqrt(1.0 + a * a)
 
 
@@ -140,10 +140,8 @@ def map_frame(belief, stair_map, depth, labels, pose, *, floor_z, origin, resolu
 def numpy_depth_to_points(depth, pose, *, hfov_deg=HFOV_DEG, intrinsics=None,
                           camera_height=CAMERA_HEIGHT, range_m=RANGE_M):
     H, W = depth.shape
-    if intrinsics is None:
-        f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
-        intrinsics = (f, f, (W - 1) / 2, (H - 1) / 2)
-    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    fx, fy, cx, cy = (float(v) for v in (intrinsics if intrinsics is not None
+                                         else hfov_intrinsics(H, W, hfov_deg)))
     c, s = math.cos(pose[3]), math.sin(pose[3])
     pos = np.array([pose[0], pose[1], pose[2] + camera_height], np.float32)
     valid = np.nan_to_num(depth, nan=-1.0) > 0

@@ -96,6 +96,7 @@ class Explorer:
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=0.88, origin=None, greedy=False, seed=0,
                  topology_config=None, max_frames=2 ** 30, jump_m=1.0, depth_scale=1.0):
+        # the robot's depth is mapped by map_depth; the world's own sensing is never called
         self.mfw = MultiFloorWorld(world_config, topology_config, "2d", camera_height=camera_height,
                                    known_coverage=False)
         c = self.mfw.config
@@ -210,8 +211,8 @@ class Explorer:
                                         jnp.asarray(self.origin), jnp.int32(advance), key,
                                         jnp.bool_(decide), max_dist=max_dist)
         self.decisions += int(decide)
-        self.last = self._decision(events, stair=stair)
-        self.last.new_goal = goal0 is None or not np.array_equal(goal0, self.last.goal_cell)
+        goal = np.asarray(self.state.world.goal, np.float32)
+        self.last = self._decision(events, goal0 is None or not np.array_equal(goal0, goal), stair)
         return self.last
 
     def _advance(self, frame_index, events):
@@ -275,7 +276,7 @@ class Explorer:
             events.append(f"stair detector failed ({type(e).__name__}: {e}): no stairs this frame")
             return none
 
-    def _decision(self, events, new_goal=True, stair=None):
+    def _decision(self, events, new_goal=False, stair=None):
         c = self.mfw.config
         if self.state is None:   # nothing mapped yet: stay
             M = c.M
@@ -286,7 +287,7 @@ class Explorer:
         if stair is None:
             stair = self.last.stair_map if self.last is not None else np.zeros((c.M, c.M), bool)
         gc = np.asarray(s.world.goal, np.float32)
-        x, y = world_xy(gc.astype(np.float64) + 0.0, self.origin.astype(np.float64), c.cell_size)
+        x, y = world_xy(gc.astype(np.float64), self.origin.astype(np.float64), c.cell_size)
         return Decision(np.array([x, y]), gc, STATES[int(s.topo.state)], int(s.topo.floor), new_goal,
                         bool(s.done), self.frame, events, np.asarray(s.world.belief), np.asarray(stair))
 

@@ -41,13 +41,14 @@ BUNDLES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bundles")
 
 
 def timed(fn, reps):
-    out = [fn() for _ in range(2)]          # compile, warm up
+    """Median ms of ``fn()`` after a compile and a warm-up call."""
+    for _ in range(2):
+        jax.block_until_ready(fn())
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    del out
     return 1000 * float(np.median(ts))
 
 
