@@ -81,6 +81,7 @@ class Topology:
     z: jnp.ndarray                # float32 [F] floor height (m)
     belief: jnp.ndarray           # uint8 [F, M, M] EXPLORED | OBSTACLE | VISITED (envs.sensor)
     stair_map: jnp.ndarray        # bool [F, M, M] l_t: stair cells seen on the floor
+    climb_map: jnp.ndarray        # bool [M, M] cells of the stair being climbed seen from on it (OnStair)
     stair_cells: jnp.ndarray      # int32 [F] stair map cells when its edges were last refreshed
     explored_cells: jnp.ndarray   # int32 [F]
     last_gain_frame: jnp.ndarray  # int32 [F] frame of the last new explored cell
@@ -260,6 +261,7 @@ class FloorStairTopology:
         return Topology(
             seen=jnp.zeros(F, bool), z=jnp.zeros(F, jnp.float32),
             belief=jnp.zeros((F, M, M), jnp.uint8), stair_map=jnp.zeros((F, M, M), bool),
+            climb_map=jnp.zeros((M, M), bool),
             stair_cells=i32(0, F),
             explored_cells=i32(0, F), last_gain_frame=i32(0, F), frames_on_floor=i32(0, F),
             done=jnp.zeros(F, bool),
@@ -313,6 +315,7 @@ class FloorStairTopology:
         on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
         topo = self._map(topo, belief, stair_obs, on_floor)
         topo = self._grow_edges(topo, on_floor)
+        topo = self._grow_climbed(topo, stair_obs)
         topo = self._transition(topo, pose[:2], coverage)
         return replace(topo, frame=topo.frame + 1, pose=pose, pose_ok=jnp.bool_(True),
                        frames_in_state=jnp.where(topo.state == state0, topo.frames_in_state + 1, 0))
@@ -411,6 +414,31 @@ class FloorStairTopology:
 
         return jax.lax.cond(may, grow, lambda t: t, topo)
 
+    def _grow_climbed(self, topo, stair_obs):
+        """OnStair: the stair's far end moves out to the farthest of its cells seen from on it (in
+        its strip: the rectangle's width grown by match_margin, past its entrance end). From its
+        floor a stair is often seen only in part (the top of a flight is out of sight from below);
+        without this, Cond 3 (leaving the rectangle) would fire mid-flight and the goal past the
+        far end would lie on the flight. The entrance end, axis and width stay."""
+        c = self.config
+        on = (topo.state == ON_STAIR) & (topo.stair >= 0)
+        s = jnp.maximum(topo.stair, 0)
+        M = topo.climb_map.shape[0]
+        rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
+        d = rc - topo.centre[s]
+        exit_dir = -topo.entrance[s] * topo.axis[s]
+        along = d[..., 0] * exit_dir[0] + d[..., 1] * exit_dir[1]
+        across = -d[..., 0] * exit_dir[1] + d[..., 1] * exit_dir[0]
+        hl, hw = topo.half_len[s], topo.half_wid[s]
+        strip = (jnp.abs(across) <= hw + c.match_margin) & (along >= -hl)
+        climb = topo.climb_map | (on & stair_obs & strip)
+        far = jnp.maximum(hl, jnp.max(jnp.where(climb, along + 0.5, -jnp.inf)))   # exit end (cells)
+        grow = jnp.where(on, (far - hl) / 2, 0.0)
+        return replace(topo, climb_map=climb,
+                       centre=topo.centre.at[s].add(grow * exit_dir), half_len=topo.half_len.at[s].add(grow),
+                       cells=topo.cells.at[s].set(jnp.maximum(
+                           topo.cells[s], (4 * (hl + grow) * hw).astype(jnp.int32))))
+
     def _transition(self, topo, rc, coverage):
         """Algorithm 2 (Cond 1-4) with f_done, g_all_visited and e_on_stair, plus the failed-attempt
         bookkeeping of stairs."""
@@ -449,7 +477,7 @@ class FloorStairTopology:
         fails = topo.fails.at[k].add(fail_go.astype(jnp.int32)).at[a].add(fail_climb.astype(jnp.int32))
         side = jnp.where(jnp.dot(rc - topo.centre[k], topo.axis[k]) >= 0, 1.0, -1.0)
         return replace(
-            topo, state=state, target=k_star,
+            topo, state=state, target=k_star, climb_map=topo.climb_map & ~cond2,
             stair=jnp.where(cond2, k_star, jnp.where(cond3, -1, topo.stair)),
             entrance=topo.entrance.at[k].set(jnp.where(cond2, side, topo.entrance[k])),
             arriving=jnp.where(cond3, topo.stair, jnp.where(fail_climb, -1, topo.arriving)),

@@ -217,6 +217,36 @@ def test_algorithm2_two_floors():
     assert bool(s.topo.done[0]) and bool(s.topo.done[1])
 
 
+def test_stair_seen_in_part_grows_while_climbing():
+    """From below only the first half of the flight is seen. While on it, the cells seen ahead
+    extend the rectangle's far end: Cond 3 waits for the top (not mid-flight, where z says no
+    floor yet), the goal moves past the true end, and the new floor has the top's height."""
+    part = np.zeros((M, M), bool)
+    part[30:34, 20:28] = True                                     # cols 20-27 of the 20-35 flight
+    s = Script().frame(15, 15, cov=0.5, stair=part, times=3).frame(15, 15, cov=0.96)
+    assert s.states[-1] == GTS and abs(float(s.topo.half_len[0]) - 4) < 1e-4
+    s.frame(32, 19.5, gain=False)
+    assert s.states[-1] == OS
+    np.testing.assert_allclose(s.goal()[0], [32, 24 + 4 + 5], atol=1e-3)   # past the part seen
+    for c_ in np.arange(19.5, 30.6, 1.0):                        # climbing, the rest in sight
+        s.frame(32, c_, z=3.0 * (c_ - 19.5) / 17, stair=STAIR, gain=False)
+    assert s.states[-1] == OS                                     # mid-flight (z 2 m): still OnStair
+    assert abs(float(s.topo.half_len[0]) - 8) < 1e-4              # the far end at col 36, entrance kept
+    np.testing.assert_allclose(s.topo.centre[0], [32, 28], atol=1e-4)
+    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)
+    for c_ in np.arange(31.5, 40.6, 1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
+    t = s.topo
+    assert s.states[-1] == EF and int(t.floor) == 1 and abs(float(t.z[1]) - 3.0) < 1e-5
+    assert int(t.floor_b[0]) == 1 and bool(t.visited[0]) and int(t.fails[0]) == 0
+    with_old = Script().frame(15, 15, cov=0.5, stair=part, times=3).frame(15, 15, cov=0.96)
+    with_old.frame(32, 19.5, gain=False)                          # climbing blind: the part seen only
+    for c_ in np.arange(19.5, 30.6, 1.0):
+        with_old.frame(32, c_, z=3.0 * (c_ - 19.5) / 17, gain=False)
+    assert with_old.states[-1] == EF                              # Cond 3 mid-flight, as before
+
+
 def test_f_done_without_coverage():
     s = Script().frame(10, 10, times=5).frame(10, 10, gain=False, times=CFG.t_thre - 1)
     assert s.states[-1] == EF
