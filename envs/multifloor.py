@@ -45,6 +45,7 @@ from lite_jax.topology import (EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, FloorS
                                inside_rectangle, local_action)
 
 SENSING = ("2d", "depth")
+MOVED_M = 0.25           # a decision whose path is shorter than this (m) stood still (see _aim)
 
 
 @pytree_dataclass
@@ -56,6 +57,7 @@ class MultiFloorState:
     budget: jnp.ndarray      # int32 frames allowed
     done_frame: jnp.ndarray  # int32 frame at which AllExplored was reached (-1: not yet)
     done: jnp.ndarray        # bool AllExplored or the budget: the episode has stopped
+    aim_path: jnp.ndarray    # float32 the world's path length (m) at the last decision
 
 
 class MultiFloorWorld:
@@ -150,16 +152,18 @@ class MultiFloorWorld:
         cr = jnp.sum(seen & explorable) / jnp.maximum(jnp.sum(explorable), 1)
         return jnp.where(on_node, cr, -1.0)
 
-    def _aim(self, ws, topo, goal):
+    def _aim(self, ws, topo, goal, moved=True):
         """The 2D world heads for the global goal (row, col), planning on planning_belief. In
         GoingToStair and OnStair the same goal, with the agent still in the middle half of the
         planning window, keeps the window and the planner's field: the field of a far goal (a
         stair round a detour) takes longer than a decision to reach the agent, and restarting it
-        every decision would leave the agent waiting where it is."""
+        every decision would leave the agent waiting where it is. Only while the agent moves
+        (``moved``: over the last decision): one that stands still is held by the soft source's
+        give-up point because the way round lies outside the kept window, which then moves to it."""
         L = self.config.L
         plan = replace(ws, belief=self.planning_belief(topo, ws.belief))
         new = self.world.aim(plan, local_action(goal, ws.pose, L))
-        keep = ((topo.state == GOING_TO_STAIR) | (topo.state == ON_STAIR)) \
+        keep = ((topo.state == GOING_TO_STAIR) | (topo.state == ON_STAIR)) & moved \
             & jnp.all(new.goal == ws.goal) & jnp.all(jnp.abs(ws.pose[:2] - ws.window - L / 2) <= L / 4)
         return replace(new, belief=ws.belief, window=jnp.where(keep, ws.window, new.window),
                        field=jnp.where(keep, ws.field, new.field))
@@ -202,7 +206,7 @@ class MultiFloorWorld:
         return MultiFloorState(
             world=ws, topo=self.fst.init(), pose=jnp.zeros(4, jnp.float32),
             floor=jnp.asarray(floor, jnp.int32), budget=jnp.asarray(budget, jnp.int32),
-            done_frame=jnp.int32(-1), done=jnp.bool_(False))
+            done_frame=jnp.int32(-1), done=jnp.bool_(False), aim_path=jnp.float32(0))
 
     def reset(self, key, building, scene=None):
         """The agent at its start floor's start cell, a random yaw, its first frame sensed."""
@@ -227,8 +231,10 @@ class MultiFloorWorld:
         ExploringFloor, the topology's goal otherwise."""
         explorer_goal = self.world.goal_from_action(state.world, action)
         goal, _ = self.fst.choose_goal(state.topo, explorer_goal)
+        moved = state.world.path_length - state.aim_path >= MOVED_M
         return jax.lax.cond(state.done, lambda s: s,
-                            lambda s: replace(s, world=self._aim(s.world, s.topo, goal)), state)
+                            lambda s: replace(s, world=self._aim(s.world, s.topo, goal, moved),
+                                              aim_path=s.world.path_length), state)
 
     def frame_step(self, state, building, key, scene=None):
         """One frame: plan and move on the current floor, z and floor, sense, the topology."""
