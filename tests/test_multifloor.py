@@ -230,3 +230,30 @@ def test_cli_multi_floor_writes_every_output(tmp_path):
         assert img is not None and min(img.shape[:2]) > 50, name
     with pytest.raises(SystemExit, match="--rows is not used with --multi-floor"):
         ev.main(["--multi-floor", "--methods", "random", "--rows", str(tmp_path / "b.md")])
+
+
+def test_kept_window_moves_to_an_agent_that_stood_still(buildings):
+    """GoingToStair keeps the planning window and field for the same goal while the agent moves;
+    one that stood still over a decision gets a window around it (the way round may lie outside
+    the kept one), and every decision records the path length it was taken at."""
+    state = MFW.reset(jax.random.PRNGKey(0), as_jnp(buildings[0]))
+    ws = state.world
+    shifted = ws.window + jnp.array([40, -30], jnp.int32)         # the agent still in its middle half
+    ws = replace(ws, window=shifted, goal=jnp.floor(ws.pose[:2]) + jnp.array([30.0, -20.0]),
+                 path_length=jnp.float32(3.0))
+    topo = replace(state.topo, state=jnp.int32(T.GOING_TO_STAIR), target=jnp.int32(0),
+                   centre=state.topo.centre.at[0].set(ws.goal))          # heading for stair 0's c_k
+    kept = MFW._aim(ws, topo, ws.goal, moved=True)
+    assert np.array_equal(kept.window, shifted) and np.array_equal(kept.field, ws.field)
+    moved_to = MFW._aim(ws, topo, ws.goal, moved=False)
+    assert np.array_equal(moved_to.window, MFW.world.local_top_left(ws.pose))
+    assert not np.array_equal(moved_to.window, shifted)
+    explorer = MFW._aim(ws, replace(topo, state=jnp.int32(T.EXPLORING_FLOOR)), ws.goal, moved=True)
+    assert np.array_equal(explorer.window, MFW.world.local_top_left(ws.pose))   # never kept there
+    s = replace(state, world=ws, topo=topo, aim_path=jnp.float32(2.9))            # moved 0.1 m
+    action = T.local_action(ws.goal, ws.pose, WORLD.L)
+    after = MFW.decide(s, action)
+    assert float(after.aim_path) == 3.0
+    assert np.array_equal(after.world.window, MFW.world.local_top_left(ws.pose))
+    after = MFW.decide(replace(s, aim_path=jnp.float32(0.0)), action)            # moved 3 m
+    assert np.array_equal(after.world.window, shifted)
