@@ -56,6 +56,7 @@ class TopologyConfig:
     beyond_stair: float = 20.0      # OnStair goal: this far past the far short side
     stall_frames: int = 250         # GoingToStair frames without getting closer: a failed attempt
     progress_cells: float = 4.0     # "closer" means by at least this much
+    stair_hysteresis: float = 20.0  # GoingToStair: k* changes only to a stair this much nearer
     on_stair_frames: int = 400      # OnStair frames before giving up (Cond 3 forced)
     arrive_frames: int = 50         # frames after leaving a stair to identify the floor, else a failed attempt
     max_fails: int = 2              # failed attempts before a stair is unreachable
@@ -214,12 +215,15 @@ def hops_to_pending(topo):
     return hops
 
 
-def choose_stair(topo, rc):
+def choose_stair(topo, rc, hysteresis=0.0):
     """k*: the stair GoingToStair heads for from the current floor (-1: none).
 
     First the stairs seen on this floor and not resolved, fewer failed attempts first, then the
     nearest c_k to the agent (the paper's k*); if there is none, a traversed stair towards the
-    floor with work left that is fewest stairs away (then fewer fails, then nearest).
+    floor with work left that is fewest stairs away (then fewer fails, then nearest). In
+    GoingToStair the stair being headed for stays k* while it is one of the best by those keys
+    and no other c_k is ``stair_hysteresis`` nearer (the nearest c_k changes as the agent walks
+    round a detour, and flipping between two stairs reaches neither).
     """
     f = topo.floor
     open_ = topo.valid & ~topo.visited & ~topo.unreachable & (topo.floor_a == f)
@@ -233,7 +237,9 @@ def choose_stair(topo, rc):
     dist = jnp.linalg.norm(topo.centre - rc, axis=-1)
     pick = (prio < big) & (prio == jnp.min(prio))
     k = jnp.argmin(jnp.where(pick, dist, jnp.inf)).astype(jnp.int32)
-    return jnp.where(jnp.any(pick), k, -1)
+    t = jnp.maximum(topo.target, 0)
+    held = (topo.state == GOING_TO_STAIR) & (topo.target >= 0) & pick[t] & (dist[t] <= dist[k] + hysteresis)
+    return jnp.where(held, topo.target, jnp.where(jnp.any(pick), k, -1))
 
 
 # --- helpers for the 2D world's local actions ----------------------------------------------------
@@ -453,7 +459,7 @@ class FloorStairTopology:
         topo = replace(topo, done=topo.done.at[f].set(topo.done[f] | (exploring & f_done)),
                        frames_on_floor=topo.frames_on_floor.at[f].add(exploring.astype(jnp.int32)))
         all_visited = g_all_visited(topo)
-        k_star = choose_stair(topo, rc)
+        k_star = choose_stair(topo, rc, c.stair_hysteresis)
         rects = edge_rects(topo)
         at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
         e_on_stair = jnp.where(on, (topo.stair >= 0) & inside_rectangle(rc, at(topo.stair), c.on_stair_margin),

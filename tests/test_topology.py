@@ -16,7 +16,8 @@ EF, GTS, OS, AE = T.EXPLORING_FLOOR, T.GOING_TO_STAIR, T.ON_STAIR, T.ALL_EXPLORE
 M = 64
 CFG = T.TopologyConfig(M=M, t_thre=8, floor_budget=200, stall_frames=6, arrive_frames=8,
                        on_stair_frames=40, min_stair_cells=10, match_margin=4.0,
-                       on_stair_margin=1.0, beyond_stair=5.0, progress_cells=1.0)
+                       on_stair_margin=1.0, beyond_stair=5.0, progress_cells=1.0,
+                       stair_hysteresis=5.0)
 FST = T.FloorStairTopology(CFG)
 UPDATE = jax.jit(FST.update)
 GOAL = jax.jit(FST.choose_goal)
@@ -39,7 +40,7 @@ def stair_instances_np(stair_map, K, min_cells):
     return [(sizes[i],) + fit_rectangle_np(lab == i + 1) for i in big]
 
 
-def choose_stair_np(t, rc):
+def choose_stair_np(t, rc, hyst):
     """k* by the rule's words: open stairs of this floor (fewest fails, then nearest), else a
     traversed stair towards the nearest floor with work left (breadth-first over floors)."""
     F, S = len(t.seen), len(t.valid)
@@ -63,7 +64,11 @@ def choose_stair_np(t, rc):
             other = t.floor_b[e] if t.floor_a[e] == f else t.floor_a[e]
             if np.isfinite(hops[other]):
                 cands.append(((1, hops[other], t.fails[e]), d, e))
-    return min(cands)[2] if cands else -1
+    if not cands:
+        return -1
+    best = min(cands)
+    held = [c for c in cands if c[2] == t.target and c[0] == best[0] and c[1] <= best[1] + hyst]
+    return t.target if t.state == GTS and held else best[2]
 
 
 def rotated_rect_mask(rng):
@@ -126,19 +131,20 @@ def random_topology(rng):
                    floor_b=jnp.asarray(fb, jnp.int32), visited=jnp.asarray(visited),
                    unreachable=jnp.asarray(unreachable), fails=jnp.asarray(fails, jnp.int32),
                    centre=jnp.asarray(rng.uniform(0, M, (S, 2)), jnp.float32),
-                   floor=jnp.int32(rng.choice(floors)))
+                   floor=jnp.int32(rng.choice(floors)), state=jnp.int32(rng.choice([EF, GTS])),
+                   target=jnp.int32(rng.integers(-1, S)))
 
 
 def test_choose_stair_matches_numpy():
     rng = np.random.default_rng(0)
-    choose = jax.jit(T.choose_stair)
+    choose = jax.jit(lambda t, rc: T.choose_stair(t, rc, 15.0))
     kinds = set()
     for _ in range(200):
         t = random_topology(rng)
         rc = rng.uniform(0, M, 2)
         got = int(choose(t, jnp.asarray(rc, jnp.float32)))
         tn = jax.tree.map(np.asarray, t)
-        assert got == choose_stair_np(tn, rc)
+        assert got == choose_stair_np(tn, rc, 15.0)
         kinds.add(-1 if got < 0 else int(tn.visited[got]))
     assert kinds == {-1, 0, 1}               # no stair, an open stair, a route: all exercised
 
@@ -284,7 +290,9 @@ def test_going_to_the_nearest_stair():
     near, far = edge_at(s.topo, (12.5, 52)), edge_at(s.topo, (32, 28))
     assert s.states[-1] == GTS and int(s.topo.target) == near     # nearer to (15, 45)
     np.testing.assert_allclose(s.goal()[0], [12.5, 52], atol=1e-4)
-    s.frame(30, 25, gain=False)                                   # now nearer the other
+    s.frame(23, 39, gain=False)                                   # 2.5 cells nearer the other:
+    assert int(s.topo.target) == near                             # k* is held, no flipping
+    s.frame(30, 25, gain=False)                                   # much nearer the other
     assert int(s.topo.target) == far
 
 
