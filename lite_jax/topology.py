@@ -19,7 +19,10 @@ lies ``floor_gap_m`` from every known one (a jumping z makes no phantom floors);
 not approached for ``stall_frames`` frames, or whose climb changes no floor, counts a failed
 attempt and after ``max_fails`` is unreachable; a floor with nothing left but traversed stairs
 routes through them to the nearest floor with work left; GoingToStair with no stair to go to is
-AllExplored; a non-finite pose leaves the topology as it was (``pose_ok`` False).
+AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
+OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
+seen only in part from its floor); a non-finite pose leaves the topology as it was (``pose_ok``
+False).
 """
 import dataclasses
 import math
