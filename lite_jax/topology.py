@@ -168,11 +168,16 @@ def stair_instances(stair_map, K, min_cells):
     return fit_rectangle(lab[None] == rep[:, None, None])
 
 
+def along_across(p, centre, axis):
+    """Point(s) p (row, col) in a rectangle's frame: (along its axis, across it) from its centre."""
+    d = p - centre
+    return (d[..., 0] * axis[..., 0] + d[..., 1] * axis[..., 1],
+            -d[..., 0] * axis[..., 1] + d[..., 1] * axis[..., 0])
+
+
 def inside_rectangle(p, rect, margin):
     """Whether point p (row, col) lies in the rectangle(s) grown by ``margin``."""
-    d = p - rect.centre
-    along = d[..., 0] * rect.axis[..., 0] + d[..., 1] * rect.axis[..., 1]
-    across = -d[..., 0] * rect.axis[..., 1] + d[..., 1] * rect.axis[..., 0]
+    along, across = along_across(p, rect.centre, rect.axis)
     return (jnp.abs(along) <= rect.half_len + margin) & (jnp.abs(across) <= rect.half_wid + margin)
 
 
@@ -434,10 +439,8 @@ class FloorStairTopology:
         s = jnp.maximum(topo.stair, 0)
         M = topo.climb_map.shape[0]
         rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
-        d = rc - topo.centre[s]
         exit_dir = -topo.entrance[s] * topo.axis[s]
-        along = d[..., 0] * exit_dir[0] + d[..., 1] * exit_dir[1]
-        across = -d[..., 0] * exit_dir[1] + d[..., 1] * exit_dir[0]
+        along, across = along_across(rc, topo.centre[s], exit_dir)      # along: towards the exit
         hl, hw = topo.half_len[s], topo.half_wid[s]
         strip = (jnp.abs(across) <= hw + c.match_margin) & (along >= -hl)
         climb = topo.climb_map | (on & stair_obs & strip)
