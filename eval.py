@@ -150,7 +150,7 @@ def world_overrides(pairs):
 def load_dataset(name, a, checkpoints):
     """The floors of a data set and the world they run in (a checkpoint's L, the data set's M)."""
     base = checkpoints[0].world if checkpoints else SMALL_WORLD if name == "small" else PAPER_WORLD
-    M = PRESETS[name].default_M if name in PRESETS else a.map_M
+    M = PRESETS[name].default_M if name in PRESETS else a.map_M or 480
     try:
         world = World(dataclasses.replace(base, **world_overrides(a.set), M=M))
     except ValueError as e:
@@ -252,7 +252,7 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         fail("--buildings and --floors-per-building must be at least 1")
     preset = a.preset or "small"
     base = checkpoints[0].world if checkpoints else MULTI_FLOOR_WORLD if preset == "small" else PAPER_WORLD
-    M = PRESETS[preset].default_M
+    M = a.map_M or max([PRESETS[preset].default_M] + [c.world.M for c in checkpoints])
     try:
         cfg = dataclasses.replace(base, **over, M=M)
     except ValueError as e:
@@ -360,7 +360,10 @@ def main(argv=None):
     ap.add_argument("--split", default="test", choices=["train", "val", "test"])
     ap.add_argument("--floors", type=int, default=8, help="floors (or maps) per data set")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (one episode per floor each)")
-    ap.add_argument("--map-M", type=int, default=480, help="global map size M for map folders")
+    ap.add_argument("--map-M", type=int, default=None,
+                    help="global map size M for map folders (default 480) and --multi-floor buildings "
+                    "(default: the preset's M, or the checkpoints' training M if larger, so a learned "
+                    "policy reads its global channels at the scale it was trained on)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a WorldConfig override for every data set (repeatable), "
                     "e.g. --set episode_frames=1000")
