@@ -11,6 +11,7 @@ memory preallocation is left at its default; memory per floor is counted from ar
 """
 import argparse
 import datetime
+import functools
 import os
 import platform
 import subprocess
@@ -31,13 +32,21 @@ def machine():
     return f"{d.device_kind} (JAX {jax.__version__})"
 
 
+@functools.cache
 def commit():
+    """The commit this process's code came from, read once (at import): a run that outlasts a new
+    commit reports the code it ran; "-dirty" marks uncommitted changes to tracked files."""
     if os.environ.get("BENCH_COMMIT"):
         return os.environ["BENCH_COMMIT"]
     try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+        return subprocess.check_output(["git", "describe", "--always", "--dirty", "--abbrev=7"],
+                                       text=True, stderr=subprocess.DEVNULL,
+                                       cwd=os.path.dirname(os.path.abspath(__file__))).strip()
     except Exception:
         return "unknown"
+
+
+commit()
 
 
 def make_rollout(world, steps):
