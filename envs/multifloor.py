@@ -3,7 +3,8 @@
 
   mfw = MultiFloorWorld(WorldConfig(...), sensing="2d")        # or "depth" with model=...
   state = mfw.reset(key, building)                             # building: jnp arrays
-  obs = mfw.observe(state)                                     # the 2D world's Observation
+  obs = mfw.observe(state)                                     # the 2D world's Observation (of
+                                                               # the planner's map: stairs blocked)
   state = mfw.step(key, state, action, building)               # one decision (25 frames)
 
 The state holds the 2D world's EnvState for the agent on its current floor (its belief is that
@@ -223,8 +224,12 @@ class MultiFloorWorld:
         return self._sense_and_perceive(state, building, scene, k_sense)
 
     def observe(self, state):
-        """The 2D world's observation of the current floor (what the 2D explorer sees)."""
-        return self.world.observe(state.world)
+        """The 2D world's observation of the current floor (what the 2D explorer sees), of the
+        planner's map: in ExploringFloor every stair cell seen is an obstacle, so no frontier, and
+        no goal, lies on a stair the planner may not enter (a stairwell's far end, out of sight
+        behind its walls, held Nearest Frontier still there until the floor's budget ran out)."""
+        ws = state.world
+        return self.world.observe(replace(ws, belief=self.planning_belief(state.topo, ws.belief)))
 
     def decide(self, state, action):
         """The policy switcher on a decision: the 2D explorer's local goal ``action`` (x, y) in

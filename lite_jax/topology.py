@@ -21,7 +21,8 @@ attempt and after ``max_fails`` is unreachable; a floor with nothing left but tr
 routes through them to the nearest floor with work left; GoingToStair with no stair to go to is
 AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
 OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
-seen only in part from its floor); a non-finite pose leaves the topology as it was (``pose_ok``
+seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it;
+a non-finite pose leaves the topology as it was (``pose_ok``
 False).
 """
 import dataclasses
@@ -328,7 +329,7 @@ class FloorStairTopology:
         topo = self._identify_floor(topo, pose[2])
         on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
         topo = self._map(topo, belief, stair_obs, on_floor)
-        topo = self._grow_edges(topo, on_floor)
+        topo = self._grow_edges(topo, on_floor, pose[:2])
         topo = self._grow_climbed(topo, stair_obs)
         topo = self._transition(topo, pose[:2], coverage)
         return replace(topo, frame=topo.frame + 1, pose=pose, pose_ok=jnp.bool_(True),
@@ -386,17 +387,19 @@ class FloorStairTopology:
                        last_gain_frame=topo.last_gain_frame.at[f].set(
                            jnp.where(gained, topo.frame, topo.last_gain_frame[f])))
 
-    def _grow_edges(self, topo, on_floor):
+    def _grow_edges(self, topo, on_floor, rc):
         """Algorithm 1 lines 11-13, when the floor's stair map has grown: each stair component of l_t
         is matched to an edge seen from this floor (its centre in the other's rectangle, grown by
         match_margin) or to a traversed edge leading here (its centre inside that rectangle), else
-        it is a new edge. The rectangle is refitted when the stair shows more cells from floor_a.
+        it is a new edge. The rectangle is refitted when the stair shows more cells from floor_a,
+        also in OnStair while z is still at the floor: from the foot of a flight the agent sees all
+        of it, where from beside it saw a corner (whose moments gave a skewed axis that walked the
+        climb into the side wall); the entrance is then the side the agent (at the foot) is on.
         Edges are never removed."""
         c = self.config
         f = topo.floor
         cells = jnp.sum(topo.stair_map[f], dtype=jnp.int32)
-        may = on_floor & ((topo.state == EXPLORING_FLOOR) | (topo.state == GOING_TO_STAIR)) \
-            & (cells != topo.stair_cells[f])
+        may = on_floor & (topo.state != ALL_EXPLORED) & (cells != topo.stair_cells[f])
 
         def grow(topo):
             inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells)
@@ -422,9 +425,14 @@ class FloorStairTopology:
 
             rect, valid, fa, fb, overflow = jax.lax.fori_loop(
                 0, c.S, body, (edge_rects(topo), topo.valid, topo.floor_a, topo.floor_b, topo.overflow))
+            s = jnp.maximum(topo.stair, 0)
+            refit = (topo.state == ON_STAIR) & (topo.stair >= 0) & (rect.cells[s] != topo.cells[s])
+            side = jnp.where(jnp.dot(rc - rect.centre[s], rect.axis[s]) >= 0, 1.0, -1.0)
             return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                            half_wid=rect.half_wid, cells=rect.cells, valid=valid, floor_a=fa,
-                           floor_b=fb, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells))
+                           floor_b=fb, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
+                           entrance=topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s])),
+                           climb_map=topo.climb_map & ~refit)
 
         return jax.lax.cond(may, grow, lambda t: t, topo)
 

@@ -268,3 +268,36 @@ def test_cli_multi_floor_runs_a_learned_policy_at_its_training_M(tmp_path):
     assert res["world"]["M"] == 480 and res["topology"]["M"] == 480 and res["world"]["L"] == 240
     assert [r["method"] for r in res["rows"]] == ["Random goals", "LITE-2D"]
     assert all(0.0 < max(b["coverage"]) <= 1.0 for m in res["buildings"].values() for b in m)
+
+
+def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
+    """In ExploringFloor the 2D explorer's observation is the planner's map: every stair cell seen
+    is an obstacle there, so Nearest Frontier's goal never lies on a stair (it once chose a
+    stairwell's unseen far end, which the planner may not enter, and stood still)."""
+    b = as_jnp(buildings[0])
+    state = MFW.reset(jax.random.PRNGKey(1), b)
+    choose = nearest_frontier(MFW.world)
+    step = jax.jit(lambda k, s: MFW.step(k, s, choose(k, jax.tree.map(lambda x: x[None],
+                                                                      MFW.observe(s)))[0], b))
+    checked = 0
+    for i in range(40):
+        state = step(jax.random.PRNGKey(i), state)
+        t = state.topo
+        if int(t.state) != T.EXPLORING_FLOOR:
+            continue
+        stairs = np.asarray(t.stair_map[int(t.floor)])
+        if not stairs.any():
+            continue
+        obs = MFW.observe(state)
+        tl = np.asarray(MFW.world.local_top_left(state.world.pose))
+        L = WORLD.L
+        local = np.zeros((L, L), bool)   # the stair cells inside the local window
+        r0, c0 = max(int(tl[0]), 0), max(int(tl[1]), 0)
+        r1, c1 = min(int(tl[0]) + L, WORLD.M), min(int(tl[1]) + L, WORLD.M)
+        local[r0 - int(tl[0]):r1 - int(tl[0]), c0 - int(tl[1]):c1 - int(tl[1])] = stairs[r0:r1, c0:c1]
+        assert np.all(np.asarray(obs.maps[0])[local] == 1)          # the local obstacle channel
+        goal = np.asarray(choose(jax.random.PRNGKey(99), jax.tree.map(lambda x: x[None], obs))[0])
+        g = np.asarray(MFW.world.goal_from_action(state.world, goal)).astype(int)
+        assert not stairs[min(max(g[0], 0), WORLD.M - 1), min(max(g[1], 0), WORLD.M - 1)]
+        checked += 1
+    assert checked >= 5

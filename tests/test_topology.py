@@ -253,6 +253,28 @@ def test_stair_seen_in_part_grows_while_climbing():
     assert with_old.states[-1] == EF                              # Cond 3 mid-flight, as before
 
 
+def test_stair_seen_as_a_corner_is_refitted_from_its_foot():
+    """Seen from beside, a walled flight shows a corner whose moments give a skewed axis; entering
+    OnStair at its foot, the whole flight in sight at floor height refits the rectangle (axis
+    along the run), the entrance is the agent's side and the goal lies past the true far end."""
+    rr, cc = np.mgrid[:M, :M]
+    corner = STAIR & ((cc - 20) + 3 * (rr - 30) <= 12)            # a triangle at the flight's foot
+    s = Script().frame(15, 15, cov=0.5, stair=corner, times=3).frame(15, 15, cov=0.96)
+    assert s.states[-1] == GTS and abs(float(s.topo.axis[0, 0])) > 0.05     # skewed
+    c0 = np.asarray(s.topo.centre[0])
+    s.frame(float(c0[0]), float(c0[1]), gain=False)               # on it (z at the floor): OnStair
+    assert s.states[-1] == OS
+    s.frame(32, 19.5, stair=STAIR, gain=False)                    # at the foot, the flight in sight
+    t = s.topo
+    assert s.states[-1] == OS and abs(abs(float(t.axis[0, 1])) - 1) < 1e-5
+    np.testing.assert_allclose(t.centre[0], [32, 28], atol=1e-4)
+    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)   # past col 36, not back
+    for c_ in np.arange(20.5, 40.6, 1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
+    assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
+
+
 def test_f_done_without_coverage():
     s = Script().frame(10, 10, times=5).frame(10, 10, gain=False, times=CFG.t_thre - 1)
     assert s.states[-1] == EF
