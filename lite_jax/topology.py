@@ -182,6 +182,11 @@ def inside_rectangle(p, rect, margin):
     return (jnp.abs(along) <= rect.half_len + margin) & (jnp.abs(across) <= rect.half_wid + margin)
 
 
+def entrance_side(rc, centre, axis):
+    """The side (+1 / -1 along ``axis``) of a stair's centre that ``rc`` is on: its entrance."""
+    return jnp.where(jnp.dot(rc - centre, axis) >= 0, 1.0, -1.0)
+
+
 def on_stair_goal(rect, entrance, beyond):
     """OnStair's goal: along the perpendicular bisector of the short sides (the centre line), past
     the far short side, on the side away from the entrance (``entrance`` = +1 / -1 along axis)."""
@@ -427,7 +432,7 @@ class FloorStairTopology:
                 0, c.S, body, (edge_rects(topo), topo.valid, topo.floor_a, topo.floor_b, topo.overflow))
             s = jnp.maximum(topo.stair, 0)
             refit = (topo.state == ON_STAIR) & (topo.stair >= 0) & (rect.cells[s] != topo.cells[s])
-            side = jnp.where(jnp.dot(rc - rect.centre[s], rect.axis[s]) >= 0, 1.0, -1.0)
+            side = entrance_side(rc, rect.centre[s], rect.axis[s])
             return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                            half_wid=rect.half_wid, cells=rect.cells, valid=valid, floor_a=fa,
                            floor_b=fb, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
@@ -495,7 +500,7 @@ class FloorStairTopology:
         a = jnp.maximum(topo.arriving, 0)
         fail_climb = (topo.arriving >= 0) & (t - topo.arrive_frame >= c.arrive_frames)
         fails = topo.fails.at[k].add(fail_go.astype(jnp.int32)).at[a].add(fail_climb.astype(jnp.int32))
-        side = jnp.where(jnp.dot(rc - topo.centre[k], topo.axis[k]) >= 0, 1.0, -1.0)
+        side = entrance_side(rc, topo.centre[k], topo.axis[k])
         return replace(
             topo, state=state, target=k_star, climb_map=topo.climb_map & ~cond2,
             stair=jnp.where(cond2, k_star, jnp.where(cond3, -1, topo.stair)),

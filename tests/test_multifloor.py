@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import eval as ev
-from envs import depth
+from envs import depth, frontier
 from envs.building import STAIR, stack_buildings, stair_ends
 from envs.floor import EXPLORABLE, NAVIGABLE
 from envs.multifloor import (MultiFloorWorld, depth_scenes, floor_coverage, generate_buildings,
@@ -261,7 +261,8 @@ def test_kept_window_moves_to_an_agent_that_stood_still(buildings):
 
 def test_cli_multi_floor_runs_a_learned_policy_at_its_training_M(tmp_path):
     """The shipped LITE-2D was trained at M=480: --multi-floor builds the small buildings on an
-    M=480 grid for every method, so its global channels have the cells-per-pixel it learned on (the start floor is explored)."""
+    M=480 grid for every method, so its global channels have the cells per pixel it learned on
+    (and the start floor is explored)."""
     res = ev.main(["--multi-floor", "--buildings", "1", "--floors-per-building", "2", "--split", "val",
                    "--methods", "random", "--checkpoint", str(ev.SHIPPED / "lite2d"),
                    "--frames-per-floor", "50", "--video", "0", "--out", str(tmp_path / "run")])
@@ -289,12 +290,8 @@ def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
         if not stairs.any():
             continue
         obs = MFW.observe(state)
-        tl = np.asarray(MFW.world.local_top_left(state.world.pose))
-        L = WORLD.L
-        local = np.zeros((L, L), bool)   # the stair cells inside the local window
-        r0, c0 = max(int(tl[0]), 0), max(int(tl[1]), 0)
-        r1, c1 = min(int(tl[0]) + L, WORLD.M), min(int(tl[1]) + L, WORLD.M)
-        local[r0 - int(tl[0]):r1 - int(tl[0]), c0 - int(tl[1]):c1 - int(tl[1])] = stairs[r0:r1, c0:c1]
+        local = np.asarray(frontier.crop(jnp.asarray(stairs), MFW.world.local_top_left(state.world.pose),
+                                         WORLD.L, False))   # the stair cells in the local window
         assert np.all(np.asarray(obs.maps[0])[local] == 1)          # the local obstacle channel
         goal = np.asarray(choose(jax.random.PRNGKey(99), jax.tree.map(lambda x: x[None], obs))[0])
         g = np.asarray(MFW.world.goal_from_action(state.world, goal)).astype(int)
