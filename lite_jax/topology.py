@@ -442,27 +442,39 @@ class FloorStairTopology:
         return jax.lax.cond(may, grow, lambda t: t, topo)
 
     def _grow_climbed(self, topo, stair_obs):
-        """OnStair: the stair's far end moves out to the farthest of its cells seen from on it (in
-        its strip: the rectangle's width grown by match_margin, past its entrance end). From its
-        floor a stair is often seen only in part (the top of a flight is out of sight from below);
-        without this, Cond 3 (leaving the rectangle) would fire mid-flight and the goal past the
-        far end would lie on the flight. The entrance end, axis and width stay."""
+        """OnStair: the stair being climbed is refitted to the cells seen of it, those of the floor
+        left inside its rectangle (grown by match_margin) and those seen from on it in its strip
+        (the rectangle's width grown by match_margin, past its entrance end): the axis and width
+        from their moments, the ends from their extent along the axis. From its floor a stair is
+        often seen only in part: the top of a flight is out of sight from below, and a depth camera
+        beside a flight sees a wedge whose moments give a skewed axis (the climb then walks into
+        the side wall). Without the far end moving out, Cond 3 (leaving the rectangle) would fire
+        mid-flight and the goal past the far end would lie on the flight. The entrance stays on
+        the side it was; an axis more than 45 degrees off the old one (a short part seen, as wide
+        as long) is not taken."""
         c = self.config
         on = (topo.state == ON_STAIR) & (topo.stair >= 0)
         s = jnp.maximum(topo.stair, 0)
         M = topo.climb_map.shape[0]
         rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
-        exit_dir = -topo.entrance[s] * topo.axis[s]
-        along, across = along_across(rc, topo.centre[s], exit_dir)      # along: towards the exit
-        hl, hw = topo.half_len[s], topo.half_wid[s]
-        strip = (jnp.abs(across) <= hw + c.match_margin) & (along >= -hl)
+        old = jax.tree.map(lambda a: a[s], edge_rects(topo))
+        exit_dir = -topo.entrance[s] * old.axis
+        along, across = along_across(rc, old.centre, exit_dir)          # along: towards the exit
+        strip = (jnp.abs(across) <= old.half_wid + c.match_margin) & (along >= -old.half_len)
         climb = topo.climb_map | (on & stair_obs & strip)
-        far = jnp.maximum(hl, jnp.max(jnp.where(climb, along + 0.5, -jnp.inf)))   # exit end (cells)
-        grow = jnp.where(on, (far - hl) / 2, 0.0)
-        return replace(topo, climb_map=climb,
-                       centre=topo.centre.at[s].add(grow * exit_dir), half_len=topo.half_len.at[s].add(grow),
-                       cells=topo.cells.at[s].set(jnp.maximum(
-                           topo.cells[s], (4 * (hl + grow) * hw).astype(jnp.int32))))
+        seen = climb | (topo.stair_map[jnp.maximum(topo.floor, 0)] & inside_rectangle(rc, old, c.match_margin))
+        fit = fit_rectangle(seen)
+        turn = jnp.dot(fit.axis, old.axis)
+        axis = jnp.where(jnp.abs(turn) >= math.sqrt(0.5), jnp.where(turn < 0, -fit.axis, fit.axis), old.axis)
+        t, _ = along_across(rc, fit.centre, axis)
+        lo, hi = jnp.min(jnp.where(seen, t - 0.5, jnp.inf)), jnp.max(jnp.where(seen, t + 0.5, -jnp.inf))
+        hl = jnp.maximum((hi - lo) / 2, 0.5)
+        refit = Rect(fit.centre + axis * (lo + hi) / 2, axis, hl, fit.half_wid,
+                     jnp.maximum(old.cells, (4 * hl * fit.half_wid).astype(jnp.int32)))
+        rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(on & (fit.cells >= c.min_stair_cells), v, a[s])),
+                            edge_rects(topo), refit)
+        return replace(topo, climb_map=climb, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
+                       half_wid=rect.half_wid, cells=rect.cells)
 
     def _transition(self, topo, rc, coverage):
         """Algorithm 2 (Cond 1-4) with f_done, g_all_visited and e_on_stair, plus the failed-attempt

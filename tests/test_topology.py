@@ -275,6 +275,30 @@ def test_stair_seen_as_a_corner_is_refitted_from_its_foot():
     assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
 
 
+def test_stair_seen_skewed_is_refitted_while_climbing():
+    """A depth camera beside a flight sees a wedge of it; the wedge's moments give a skewed axis
+    and no refit happens at the foot (nothing new is seen there). On the flight, above the floor,
+    the treads seen ahead refit the axis along the run and the centre line onto the flight."""
+    rr, cc = np.mgrid[:M, :M]
+    wedge = STAIR & ((cc - 20) + 3 * (rr - 30) <= 12)              # the near corner of the flight
+    s = Script().frame(15, 15, cov=0.5, stair=wedge, times=3).frame(15, 15, cov=0.96)
+    assert s.states[-1] == GTS and abs(float(s.topo.axis[0, 0])) > 0.05     # skewed
+    c0 = np.asarray(s.topo.centre[0])
+    s.frame(float(c0[0]), float(c0[1]), gain=False)
+    assert s.states[-1] == OS
+    s.frame(float(c0[0]), float(c0[1]), z=0.6, stair=STAIR, gain=False)   # up the flight: z off the floor
+    s.frame(32, 23.5, z=0.7, stair=STAIR, gain=False)
+    t = s.topo
+    assert s.states[-1] == OS and abs(abs(float(t.axis[0, 1])) - 1) < 1e-5
+    np.testing.assert_allclose(t.centre[0], [32, 28], atol=1e-4)
+    np.testing.assert_allclose([t.half_len[0], t.half_wid[0]], [8, 2], atol=1e-3)
+    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)   # on the centre line
+    for c_ in np.arange(24.5, 40.6, 1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
+    assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
+
+
 def test_f_done_without_coverage():
     s = Script().frame(10, 10, times=5).frame(10, 10, gain=False, times=CFG.t_thre - 1)
     assert s.states[-1] == EF
