@@ -5,7 +5,8 @@ cells of ``resolution`` from ``origin``, rows growing with y) plus the 1 x M x M
 Heights are relative to the current floor's z. A frame marks:
   * OBSTACLE (with EXPLORED) at points of walls / floors whose height is in the agent's band
     ``band`` (default 0.1-1.5 m);
-  * EXPLORED at points below the band (the floor) and at stair points of any height;
+  * EXPLORED at points of the floor (within the band's foot, ``band[0]``, of its height) and at
+    stair points of any height; points further below (the floor under a stairwell) mark nothing;
   * EXPLORED along each pixel column's horizontal ray (the camera has no pitch or roll, so every
     pixel of a column looks along one horizontal direction, ``column_directions``), in the cells
     it crosses (samples every 0.7 cells), as far as the furthest of the column's pixels sees free
@@ -94,7 +95,7 @@ def update_floor_map(belief, stair_map, camera, points, hit, labels, dirs, *, fl
     h = pts[:, 2] - floor_z
     stair = ok & (lab == LABEL_STAIR)
     obstacle = ok & ~stair & (h >= band[0]) & (h <= band[1])
-    seen = ok & (stair | (h < band[0]))
+    seen = ok & (stair | (jnp.abs(h) < band[0]))               # the floor (not below it: a drop)
     pval = jnp.where(obstacle, EXPLORED | OBSTACLE, jnp.where(seen, EXPLORED, 0))
 
     # free space: sample t of column u is free where any valid pixel of the column sees it free
@@ -187,7 +188,8 @@ def numpy_update_floor_map(belief, stair_map, camera, points, hit, labels, dirs,
                     if rc:
                         stair_map[rc] = True
                 elif h < band[0]:
-                    mark(q[0], q[1], EXPLORED)
+                    if h > -band[0]:
+                        mark(q[0], q[1], EXPLORED)
                 elif h <= band[1]:
                     mark(q[0], q[1], EXPLORED | OBSTACLE)
             d = (p[:2] - camera[:2]).astype(f32)

@@ -83,3 +83,25 @@ def test_nothing_behind_a_wall_is_explored():
     assert np.all(occ[(belief & OBSTACLE) > 0])          # obstacles only on walls
     assert np.all(belief[40:56, 50] & OBSTACLE)          # the wall's face ahead
     assert (belief[10:86, 10:50] & EXPLORED).mean() > 0.3 and not np.any(stair)
+
+
+def test_points_below_the_floor_mark_nothing():
+    """A point well below the floor (the floor under a stairwell, seen through it) says nothing of
+    this floor; a floor point marks EXPLORED, a wall point in the band an obstacle, a stair point
+    below the floor (a flight going down) the stair map."""
+    camera = np.array([0.025, 0.025, 0.88], np.float32)                 # cell (0, 0)
+    points = np.array([[[1.025, 0.525, -2.0], [1.525, 0.525, 0.0], [0.525, 1.525, 0.8],
+                        [1.025, 1.525, -1.0]]], np.float32)
+    labels = np.array([[2, 2, 1, 3]], np.int32)
+    dirs = np.array([[1.0, 0.0]] * 4, np.float32)
+    args = (np.zeros((48, 48), np.uint8), np.zeros((48, 48), bool), camera, points,
+            np.ones((1, 4), bool), labels, dirs)
+    kw = dict(floor_z=0.0, origin=(0.0, 0.0), resolution=0.05, max_dist=0.0)   # no free rays
+    for belief, stair in (semantic_map.update_floor_map(*map(jnp.asarray, args), **kw),
+                          semantic_map.numpy_update_floor_map(*args, **kw)):
+        belief, stair = np.asarray(belief), np.asarray(stair)
+        assert belief[10, 20] == 0                                       # below the floor
+        assert belief[10, 30] == EXPLORED                                # the floor
+        assert belief[30, 10] == EXPLORED | OBSTACLE                     # a wall
+        assert stair[30, 20] and belief[30, 20] == EXPLORED              # a flight going down
+        assert belief.astype(bool).sum() == 4                            # and the camera's cell
