@@ -449,9 +449,10 @@ class FloorStairTopology:
         often seen only in part: the top of a flight is out of sight from below, and a depth camera
         beside a flight sees a wedge whose moments give a skewed axis (the climb then walks into
         the side wall). Without the far end moving out, Cond 3 (leaving the rectangle) would fire
-        mid-flight and the goal past the far end would lie on the flight. The entrance stays on
-        the side it was; an axis more than 45 degrees off the old one (a short part seen, as wide
-        as long) is not taken."""
+        mid-flight and the goal past the far end would lie on the flight. The rectangle never
+        shrinks (the agent entered it: its old ends and width are kept where the cells seen reach
+        less far), the entrance stays on the side it was, and an axis more than 45 degrees off
+        the old one (a short part seen, as wide as long) is not taken."""
         c = self.config
         on = (topo.state == ON_STAIR) & (topo.stair >= 0)
         s = jnp.maximum(topo.stair, 0)
@@ -467,10 +468,13 @@ class FloorStairTopology:
         turn = jnp.dot(fit.axis, old.axis)
         axis = jnp.where(jnp.abs(turn) >= math.sqrt(0.5), jnp.where(turn < 0, -fit.axis, fit.axis), old.axis)
         t, _ = along_across(rc, fit.centre, axis)
-        lo, hi = jnp.min(jnp.where(seen, t - 0.5, jnp.inf)), jnp.max(jnp.where(seen, t + 0.5, -jnp.inf))
-        hl = jnp.maximum((hi - lo) / 2, 0.5)
-        refit = Rect(fit.centre + axis * (lo + hi) / 2, axis, hl, fit.half_wid,
-                     jnp.maximum(old.cells, (4 * hl * fit.half_wid).astype(jnp.int32)))
+        ends = jnp.stack([jnp.dot(old.centre + e * old.half_len * old.axis - fit.centre, axis)
+                          for e in (-1.0, 1.0)])                       # it never shrinks: the agent
+        lo = jnp.minimum(jnp.min(jnp.where(seen, t - 0.5, jnp.inf)), jnp.min(ends))   # entered it
+        hi = jnp.maximum(jnp.max(jnp.where(seen, t + 0.5, -jnp.inf)), jnp.max(ends))
+        hl, hw = (hi - lo) / 2, jnp.maximum(fit.half_wid, old.half_wid)
+        refit = Rect(fit.centre + axis * (lo + hi) / 2, axis, hl, hw,
+                     jnp.maximum(old.cells, (4 * hl * hw).astype(jnp.int32)))
         rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(on & (fit.cells >= c.min_stair_cells), v, a[s])),
                             edge_rects(topo), refit)
         return replace(topo, climb_map=climb, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,

@@ -290,9 +290,12 @@ def test_stair_seen_skewed_is_refitted_while_climbing():
     s.frame(32, 23.5, z=0.7, stair=STAIR, gain=False)
     t = s.topo
     assert s.states[-1] == OS and abs(abs(float(t.axis[0, 1])) - 1) < 1e-5
-    np.testing.assert_allclose(t.centre[0], [32, 28], atol=1e-4)
-    np.testing.assert_allclose([t.half_len[0], t.half_wid[0]], [8, 2], atol=1e-3)
-    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)   # on the centre line
+    assert abs(float(t.centre[0, 0]) - 32) < 1e-4                 # the centre line on the flight
+    lo, hi = float(t.centre[0, 1] - t.half_len[0]), float(t.centre[0, 1] + t.half_len[0])
+    assert 18.5 <= lo <= 20 and abs(hi - 36) < 1e-3               # the flight, never shrunk
+    assert float(t.half_wid[0]) >= 2 - 1e-4
+    g = s.goal()[0]
+    assert abs(g[0] - 32) < 1e-4 and abs(g[1] - (36 + 5)) < 1e-3  # past the far end, on the line
     for c_ in np.arange(24.5, 40.6, 1.0):
         s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
     s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
