@@ -468,10 +468,10 @@ class FloorStairTopology:
         turn = jnp.dot(fit.axis, old.axis)
         axis = jnp.where(jnp.abs(turn) >= math.sqrt(0.5), jnp.where(turn < 0, -fit.axis, fit.axis), old.axis)
         t, _ = along_across(rc, fit.centre, axis)
-        ends = jnp.stack([jnp.dot(old.centre + e * old.half_len * old.axis - fit.centre, axis)
-                          for e in (-1.0, 1.0)])                       # it never shrinks: the agent
-        lo = jnp.minimum(jnp.min(jnp.where(seen, t - 0.5, jnp.inf)), jnp.min(ends))   # entered it
-        hi = jnp.maximum(jnp.max(jnp.where(seen, t + 0.5, -jnp.inf)), jnp.max(ends))
+        mid = jnp.dot(old.centre - fit.centre, axis)                     # it never shrinks: the
+        reach = old.half_len * jnp.abs(jnp.dot(old.axis, axis))          # agent entered it
+        lo = jnp.minimum(jnp.min(jnp.where(seen, t - 0.5, jnp.inf)), mid - reach)
+        hi = jnp.maximum(jnp.max(jnp.where(seen, t + 0.5, -jnp.inf)), mid + reach)
         hl, hw = (hi - lo) / 2, jnp.maximum(fit.half_wid, old.half_wid)
         refit = Rect(fit.centre + axis * (lo + hi) / 2, axis, hl, hw,
                      jnp.maximum(old.cells, (4 * hl * hw).astype(jnp.int32)))
