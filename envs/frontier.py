@@ -2,7 +2,8 @@
 
 A frontier edge cell is an EXPLORED, non-OBSTACLE cell with an unexplored 4-neighbour (paper V-B:
 the frontier reward uses these edge cells directly, not clusters). Clusters (8-connected
-components of frontier cells) serve the frontier baselines.
+components of frontier cells) serve the frontier baselines; ``frontier_regions`` keeps those of at
+least a minimum size (Yamauchi's frontier regions: a gap smaller than the robot is not one).
 """
 import jax
 import jax.numpy as jnp
@@ -79,3 +80,11 @@ def frontier_clusters(mask):
 
     lab, _ = jax.lax.while_loop(cond, body, (lab0, jnp.array(True)))
     return jnp.where(mask, lab, -1)
+
+
+def frontier_regions(mask, min_cells):
+    """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells."""
+    lab = frontier_clusters(mask).reshape(-1)
+    n = lab.shape[0]
+    size = jnp.zeros(n + 1, jnp.int32).at[jnp.where(lab >= 0, lab, n)].add(1)
+    return mask & (size[jnp.maximum(lab, 0)] >= min_cells).reshape(mask.shape)

@@ -74,6 +74,29 @@ def frontier_edges(belief):
     return out
 
 
+def frontier_regions(mask, min_cells):
+    """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells (flood fill)."""
+    h, w = mask.shape
+    out, done = np.zeros_like(mask), np.zeros_like(mask)
+    for r0, c0 in zip(*np.nonzero(mask)):
+        if done[r0, c0]:
+            continue
+        comp, todo = [], [(r0, c0)]
+        done[r0, c0] = True
+        while todo:
+            r, c = todo.pop()
+            comp.append((r, c))
+            for rr in (r - 1, r, r + 1):
+                for cc in (c - 1, c, c + 1):
+                    if 0 <= rr < h and 0 <= cc < w and mask[rr, cc] and not done[rr, cc]:
+                        done[rr, cc] = True
+                        todo.append((rr, cc))
+        if len(comp) >= min_cells:
+            for r, c in comp:
+                out[r, c] = True
+    return out
+
+
 def goal_frontier_distance(belief, goal, d_max):
     f = frontier_edges(belief)
     g = np.floor(goal).astype(int)

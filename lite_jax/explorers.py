@@ -45,15 +45,19 @@ def _cell_to_goal(idx, L):
     return jnp.stack([cidx, r]).astype(jnp.float32) + 0.5     # (x, y) = (col, row)
 
 
-def nearest_frontier(world, min_dist_m=0.5, sweeps=None):
-    """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``)."""
-    L = world.config.L
+def nearest_frontier(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
+    """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``) of
+    the frontier regions at least ``min_region_m`` long (default the robot's diameter, as there:
+    a smaller gap cannot be passed, nor a sliver behind a corner seen from it)."""
+    c = world.config
+    L = c.L
     sweeps = sweeps or world.P * 2
-    min_d = min_dist_m / world.config.cell_size
+    min_d = min_dist_m / c.cell_size
+    min_cells = math.ceil((2 * c.agent_radius if min_region_m is None else min_region_m) / c.cell_size)
 
     def one(key, maps):
         b = local_belief(maps)
-        f = frontier.frontier_edges(b)
+        f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
         d = geodesic_from_agent(b, world, sweeps)
         cost = jnp.where(f & (d >= min_d), d, jnp.inf).reshape(-1)
         k = jnp.argmin(cost)

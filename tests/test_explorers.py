@@ -39,3 +39,25 @@ def test_eval_cli_errors_are_clear(tmp_path):
         ev.main(["--checkpoint", str(tmp_path / "none.npz")])
     with pytest.raises(SystemExit, match="unknown preset 'nope'"):
         ev.main(["--preset", "nope", "--floors", "1"])
+
+
+def test_nearest_frontier_skips_regions_smaller_than_the_robot():
+    """A one-cell hole in the map 15 cells away (its frontier: 4 cells) is no frontier region for
+    Yamauchi's explorer: it heads for the open side 49 cells away; with regions of any size it
+    takes the hole."""
+    from types import SimpleNamespace
+    world = World(WorldConfig(L=120, M=240))
+    explored = np.zeros((120, 120), np.uint8)
+    obstacle = np.zeros_like(explored)
+    explored[30:90, 50:110] = 1                    # known free, open (unknown) beyond column 109
+    obstacle[29, 50:110] = obstacle[90, 50:110] = obstacle[29:91, 49] = 1
+    explored[obstacle > 0] = 1
+    explored[60, 75] = 0                           # the hole; the agent is at (60, 60)
+    maps = np.zeros((1, 8, 120, 120), np.uint8)
+    maps[0, 0], maps[0, 1] = obstacle, explored
+    obs = SimpleNamespace(maps=jnp.asarray(maps), orientation=jnp.zeros(1, jnp.int32))
+    key = jax.random.PRNGKey(0)
+    x, y = np.asarray(nearest_frontier(world)(key, obs))[0]
+    assert x >= 108 and 30 <= y < 90                # (x, y) = (col, row): the open side
+    x, y = np.asarray(nearest_frontier(world, min_region_m=0.0)(key, obs))[0]
+    assert abs(x - 75.5) <= 1.5 and abs(y - 60.5) <= 1.5

@@ -96,6 +96,15 @@ def test_frontier_clusters_match_scipy(seed):
     assert np.all(lab[~m] == -1)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_frontier_regions_match_numpy(seed):
+    m = np.random.default_rng(seed).random((40, 40)) < 0.3
+    for k in (1, 3, 8):
+        got = np.asarray(frontier.frontier_regions(jnp.asarray(m), k))
+        np.testing.assert_array_equal(got, ref.frontier_regions(m, k))
+    assert ref.frontier_regions(m, 3).sum() < m.sum()      # some components are dropped
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_planner_relaxation_matches_numpy(seed):
     rng = np.random.default_rng(seed)
