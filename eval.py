@@ -37,6 +37,7 @@ import numpy as np
 
 from envs.benchmark import append_rows, commit, machine
 from envs.building import stack_buildings
+from envs.depth import CAMERA_PITCH_DEG
 from envs.floor import FloorError, stack_floors
 from envs.maps import load_map_folder
 from envs.multifloor import SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes
@@ -271,7 +272,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         model, scenes = scene_model(m), jax.tree.map(jnp.asarray, scenes)
     topo = TopologyConfig(F=F, S=max(8, batch.stair_on.shape[1]), M=M, cell_size=cfg.cell_size,
                           success_coverage=cfg.success_coverage, floor_budget=cfg.episode_frames)
-    mfw = MultiFloorWorld(cfg, topo, a.sensing, frames_per_floor=a.frames_per_floor, model=model)
+    mfw = MultiFloorWorld(cfg, topo, a.sensing, frames_per_floor=a.frames_per_floor, model=model,
+                          camera_pitch_deg=a.camera_pitch)
     n_floors = np.asarray(batch.n_floors)
     print(f"{B} {preset} buildings of the {a.split} split ({', '.join(map(str, n_floors))} floors; "
           f"generated in {time.perf_counter() - t0:.0f} s), L={cfg.L} M={M}, {a.sensing} sensing, "
@@ -332,7 +334,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     results = {"argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(),
                "commit": commit(), "preset": preset, "split": a.split, "sensing": a.sensing,
                "world": dataclasses.asdict(cfg), "topology": dataclasses.asdict(topo),
-               "frames_per_floor": mfw.frames_per_floor, "floors": n_floors.tolist(), "seeds": seeds,
+               "frames_per_floor": mfw.frames_per_floor, "camera_pitch_deg": mfw.camera_pitch_deg,
+               "floors": n_floors.tolist(), "seeds": seeds,
                "rows": rows, "buildings": per_building, "speed": speed, "wall_s": wall}
     report.write_json(os.path.join(out, "table3.json"), results)
     print(table, end="")
@@ -385,6 +388,8 @@ def main(argv=None):
                     help="the 2D raycaster, or the mjx depth camera with semantic mapping")
     mf.add_argument("--frames-per-floor", type=int,
                     help="frame budget per floor (default 1.5 x the world's episode_frames)")
+    mf.add_argument("--camera-pitch", type=float, default=CAMERA_PITCH_DEG,
+                    help="depth camera down-tilt in degrees (default %(default)s)")
     a = ap.parse_args(argv)
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]

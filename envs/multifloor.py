@@ -36,6 +36,7 @@ import numpy as np
 
 from envs import sensor
 from envs.building import STAIR, building_boxes, generate_building, mjx_scene, step_pose
+from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
 from envs.floor import EXPLORABLE
 from envs.procedural import floor_key
 from envs.pytree import pytree_dataclass, replace
@@ -66,13 +67,13 @@ class MultiFloorWorld:
     the world's M, cell size and success coverage, ``floor_budget`` = the world's episode) and a
     sensor (``sensing`` "2d" or "depth"; depth needs ``model``, the mjx Model of
     ``envs.depth.scene_model`` shared by the buildings' scenes, and images of ``depth_hw`` pixels
-    at ``camera_height`` m). ``frames_per_floor``: the frame budget per floor of a building
+    at ``camera_height`` m, pitched down by ``camera_pitch_deg``). ``frames_per_floor``: the frame budget per floor of a building
     (default 1.5 x the world's episode). ``known_coverage``: f_done may use the floor's true
     explored ratio (simulation); False: only T_thre and the time budget, as on a robot."""
 
     def __init__(self, world_config=WorldConfig(), topology_config=None, sensing="2d", *,
-                 frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=0.88,
-                 known_coverage=True):
+                 frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=CAMERA_HEIGHT,
+                 camera_pitch_deg=CAMERA_PITCH_DEG, known_coverage=True):
         wc = world_config
         tc = topology_config or TopologyConfig(M=wc.M, cell_size=wc.cell_size,
                                                success_coverage=wc.success_coverage,
@@ -86,7 +87,8 @@ class MultiFloorWorld:
                              f"from the world's M={wc.M}, cell_size={wc.cell_size}")
         self.world, self.fst, self.sensing, self.model = World(wc), FloorStairTopology(tc), sensing, model
         self.frames_per_floor = frames_per_floor or (3 * wc.episode_frames) // 2
-        self.depth_hw, self.camera_height, self.known_coverage = depth_hw, camera_height, known_coverage
+        self.depth_hw, self.known_coverage = depth_hw, known_coverage
+        self.camera_height, self.camera_pitch_deg = camera_height, camera_pitch_deg
 
     @property
     def config(self):
@@ -112,7 +114,8 @@ class MultiFloorWorld:
         return jnp.where(free, belief & ~jnp.uint8(OBSTACLE), belief)
 
     def sense(self, building, scene, floor, rc_pose, pose, key):
-        """(this frame's map uint8 [M, M], stair cells seen bool [M, M], the camera's (depth,
+        """(this frame's map uint8 [M, M], stair cells seen bool [M, M], their world z float32
+        [M, M] (depth sensing; None with "2d": the 2D sensor has no heights), the camera's (depth,
         labels) [H, W] (depth sensing; [1, 1] zeros with "2d")) on ``floor`` at ``rc_pose``
         (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
         c = self.config
@@ -121,27 +124,29 @@ class MultiFloorWorld:
             cells = building.cells[floor]
             m = self.world.sense(empty, cells, rc_pose, key)
             raw = (jnp.zeros((1, 1), jnp.float32), jnp.zeros((1, 1), jnp.int32))
-            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0), raw
+            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0), None, raw
         from envs import depth
         d, label = depth.depth_camera(self.model, scene, pose, height=self.depth_hw[0],
                                       width=self.depth_hw[1], hfov_deg=c.hfov_deg,
-                                      range_m=c.range_m, camera_height=self.camera_height)
+                                      range_m=c.range_m, camera_height=self.camera_height,
+                                      camera_pitch_deg=self.camera_pitch_deg)
         return (*self.map_depth(d, label, pose, rc_pose, building.origin), (d, label))
 
     def map_depth(self, depth, labels, pose, rc_pose, origin, intrinsics=None, max_dist=None):
-        """(this frame's map, stair cells seen) of a z-depth image and its stair labels (the
+        """(this frame's map, stair cells seen, their z) of a z-depth image and its stair labels (the
         semantic sensor's, or a detector's mask as LABEL_STAIR) at ``pose`` (x, y, z, yaw) =
         ``rc_pose`` (row, col, yaw), heights from the pose's z, the agent's cells VISITED: the
         simulator's camera, or a robot's (``intrinsics``, lite_jax.runtime)."""
         from envs import semantic_map
         c = self.config
         M = c.M
-        m, stair = semantic_map.map_frame(
+        m, stair, stair_z = semantic_map.map_frame(
             jnp.zeros((M, M), jnp.uint8), jnp.zeros((M, M), bool), depth, labels, pose,
             floor_z=pose[2], origin=origin, resolution=c.cell_size, intrinsics=intrinsics,
-            hfov_deg=c.hfov_deg, camera_height=self.camera_height, range_m=c.range_m,
+            hfov_deg=c.hfov_deg, camera_height=self.camera_height,
+            camera_pitch_deg=self.camera_pitch_deg, range_m=c.range_m,
             max_dist=max_dist)
-        return sensor.mark_visited(m, rc_pose), stair
+        return sensor.mark_visited(m, rc_pose), stair, stair_z
 
     def coverage(self, topo, frame_map, z, cells):
         """The current floor node's explored ratio of ``cells``' explorable area with this frame,
@@ -169,13 +174,14 @@ class MultiFloorWorld:
         return replace(new, belief=ws.belief, window=jnp.where(keep, ws.window, new.window),
                        field=jnp.where(keep, ws.field, new.field))
 
-    def perceive(self, state, frame_map, stair_obs, coverage=-1.0):
-        """The topology takes a sensed frame (at ``state.pose``, ``state.world.pose``): maps, FSM,
+    def perceive(self, state, frame_map, stair_obs, coverage=-1.0, stair_z=None):
+        """The topology takes a sensed frame (at ``state.pose``, ``state.world.pose``; ``stair_z``
+        the stair cells' world z, None: unknown): maps, FSM,
         the current floor's map, and the switcher's goal at once on entering GoingToStair,
         OnStair or AllExplored; the episode stops at AllExplored or the budget."""
         topo0, ws = state.topo, state.world
         pose = jnp.stack([ws.pose[0], ws.pose[1], state.pose[2], ws.pose[2]])
-        topo = self.fst.update(topo0, pose, frame_map, stair_obs, coverage)
+        topo = self.fst.update(topo0, pose, frame_map, stair_obs, coverage, stair_z)
         ws = replace(ws, belief=topo.belief[jnp.maximum(topo.floor, 0)] | frame_map)
         goal, stop = self.fst.choose_goal(topo, ws.goal)
         switch = (topo.state != topo0.state) & (topo.state != EXPLORING_FLOOR)
@@ -190,10 +196,11 @@ class MultiFloorWorld:
         pose, floor = step_pose(building, state.floor, x, y, state.world.pose[2])
         # the agent's cells from its world pose, as a robot's runtime has them (bit for bit)
         ws = replace(state.world, pose=cell_pose(pose, building.origin, building.resolution))
-        frame_map, stair_obs, (d, label) = self.sense(building, scene, floor, ws.pose, pose, key)
+        frame_map, stair_obs, stair_z, (d, label) = self.sense(building, scene, floor, ws.pose, pose, key)
         cov = self.coverage(state.topo, frame_map, pose[2], building.cells[floor]) \
             if self.known_coverage else -1.0
-        state = self.perceive(replace(state, world=ws, pose=pose, floor=floor), frame_map, stair_obs, cov)
+        state = self.perceive(replace(state, world=ws, pose=pose, floor=floor), frame_map, stair_obs, cov,
+                              stair_z)
         return state, {"depth": d, "labels": label, "pose": pose}
 
     # --- the API ------------------------------------------------------------------------------
@@ -330,7 +337,7 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
     """One depth-sensing episode in one building, recorded as a robot would record it for the
     deployment runtime (``lite_jax.runtime``, ``python -m lite_jax.runtime replay``): per frame
     ``depth`` [N, H, W], ``labels``, ``pose`` [N, 4] (x, y, z, yaw), the camera's ``intrinsics``,
-    the map ``origin``, the episode's ``budget``, and the decisions taken there (``goal`` [N, 2]
+    ``camera_height`` and ``camera_pitch_deg``, the map ``origin``, the episode's ``budget``, and the decisions taken there (``goal`` [N, 2]
     (row, col), FSM ``state`` and topology ``floor``), up to AllExplored or ``max_frames``. The
     explorer's key at decision n is ``fold_in(key(seed), n)``, as the runtime's; ``mfw`` should
     have ``known_coverage=False`` (a robot has no true map). Host loop over decisions."""
@@ -376,7 +383,8 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
     H, W = out["depth"].shape[1:]
     out.update(intrinsics=np.asarray(hfov_intrinsics(H, W, c.hfov_deg), np.float64),
                origin=np.asarray(building.origin, np.float32), budget=np.int64(state.budget),
-               camera_height=np.float64(mfw.camera_height))
+               camera_height=np.float64(mfw.camera_height),
+               camera_pitch_deg=np.float64(mfw.camera_pitch_deg))
     return out
 
 

@@ -13,8 +13,9 @@ robot's pose replaces the simulator's planner and the robot's own navigation dri
 a simulator episode replayed here gives its decisions again (tests/test_runtime.py). f_done is
 T_thre or the floor's time budget (no true map on a robot). No training code is imported.
 
-Conventions: world frame z up, metres, yaw from +x towards +y; the camera looks along the yaw with
-no pitch or roll, ``camera_height`` above the pose's z (the ground under the robot); depth is
+Conventions: world frame z up, metres, yaw from +x towards +y; the camera looks along the yaw,
+pitched down by ``camera_pitch_deg`` (no roll), ``camera_height`` above the pose's z (the ground
+under the robot); both default to the simulator's camera (0.88 m, 20 deg); depth is
 z-depth (metres, or integers times ``depth_scale``: 0.001 for a 16-bit PNG in mm); intrinsics
 (fx, fy, cx, cy) in OpenCV's convention or a 3 x 3 K. The global map (M x M cells) is centred on
 the first pose unless ``origin`` (world (x, y) of cell (0, 0)) is given.
@@ -33,7 +34,6 @@ import dataclasses
 import io
 import json
 import logging
-import math
 import os
 import sys
 
@@ -42,9 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.building import LABEL_STAIR
+from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
 from envs.multifloor import MultiFloorWorld, cell_pose, world_xy
 from envs.pytree import replace
-from envs.semantic_map import depth_to_points, max_ray_length
+from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig
 from lite_jax.explorers import BASELINES
 from lite_jax.topology import STATES
@@ -80,12 +81,6 @@ def as_intrinsics(k):
     return a
 
 
-def free_ray_length(width, intrinsics, range_m):
-    """The mapping's free-space ray length (m, static: it sets the samples per ray): the image's
-    longest ray at ``range_m``, rounded up to 0.5 m so that close intrinsics share one compile."""
-    return math.ceil(2 * max_ray_length(width, range_m, intrinsics=intrinsics)) / 2
-
-
 class Explorer:
     """One robot's explorer. ``explorer``: a baseline name of ``lite_jax.explorers.BASELINES`` or
     a learned policy (``from_bundle``); ``stairs``: "ground_truth" (``labels`` given with each
@@ -94,11 +89,12 @@ class Explorer:
     YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``."""
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
-                 stairs="geometric", camera_height=0.88, origin=None, greedy=False, seed=0,
+                 stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
+                 origin=None, greedy=False, seed=0,
                  topology_config=None, max_frames=2 ** 30, jump_m=1.0, depth_scale=1.0):
         # the robot's depth is mapped by map_depth; the world's own sensing is never called
         self.mfw = MultiFloorWorld(world_config, topology_config, "2d", camera_height=camera_height,
-                                   known_coverage=False)
+                                   camera_pitch_deg=camera_pitch_deg, known_coverage=False)
         c = self.mfw.config
         if policy is not None:
             from lite_jax.rollout import policy_goals
@@ -121,8 +117,8 @@ class Explorer:
             rc = cell_pose(pose, origin, res)
             moved = jnp.linalg.norm(rc[:2] - ws.pose[:2]) * res
             ws = replace(ws, pose=rc, frame=ws.frame + advance, path_length=ws.path_length + moved)
-            m, stair = mfw.map_depth(depth, labels, pose, rc, origin, intrinsics, max_dist)
-            state = mfw.perceive(replace(state, world=ws, pose=pose), m, stair)
+            m, stair, stair_z = mfw.map_depth(depth, labels, pose, rc, origin, intrinsics, max_dist)
+            state = mfw.perceive(replace(state, world=ws, pose=pose), m, stair, stair_z=stair_z)
             act = lambda s: mfw.decide(s, choose(key, jax.tree.map(lambda x: x[None], mfw.observe(s)))[0])
             state = jax.lax.cond(decide, act, lambda s: s, state)
             f = jnp.maximum(state.topo.floor, 0)
@@ -131,7 +127,8 @@ class Explorer:
         self._first = jax.jit(first)
         self._frame = jax.jit(frame, static_argnames="max_dist")
         self._points = jax.jit(lambda d, p, k: depth_to_points(
-            d, p, intrinsics=k, camera_height=camera_height, range_m=c.range_m)[0])
+            d, p, intrinsics=k, camera_height=camera_height, camera_pitch_deg=camera_pitch_deg,
+            range_m=c.range_m)[0])
         self.reset()
 
     @classmethod
@@ -204,7 +201,8 @@ class Explorer:
         advance, self.applied = self.frame - self.applied, self.frame
         decide = self.decisions == 0 or (self.frame // fpg) != ((self.frame - advance) // fpg)
         key = jax.random.fold_in(jax.random.key(self.seed), self.decisions)
-        max_dist = free_ray_length(depth.shape[1], intrinsics, self.mfw.config.range_m)
+        max_dist = free_ray_length(depth.shape, intrinsics, self.mfw.config.range_m,
+                                   self.mfw.camera_pitch_deg)
         goal0 = None if self.last is None else self.last.goal_cell
         self.state, stair = self._frame(self.state, jnp.asarray(depth), jnp.asarray(labels),
                                         jnp.asarray(pose), jnp.asarray(intrinsics, jnp.float32),
@@ -297,11 +295,15 @@ class RecordingError(ValueError):
     pass
 
 
+META = ("origin", "budget", "camera_height", "camera_pitch_deg", "depth_scale")  # a recording's optional settings
+
+
 def load_recording(path):
     """Frames of a recording: an .npz (``depth`` [N, H, W] m (or integers x ``depth_scale``),
     ``pose`` [N, 4], ``intrinsics`` [4], [3, 3] or [N, 4]; optional ``labels``, ``rgb``,
-    ``frame_index``, ``origin``, ``budget``, ``camera_height``, ``depth_scale``) or a folder
-    (``intrinsics.json`` {fx, fy, cx, cy} or {K}, optional depth_scale / camera_height / origin;
+    ``frame_index``, ``origin``, ``budget``, ``camera_height``, ``camera_pitch_deg``,
+    ``depth_scale``) or a folder (``intrinsics.json`` {fx, fy, cx, cy} or {K}, optional
+    depth_scale / camera_height / camera_pitch_deg / origin;
     ``poses.csv`` with columns frame, x, y, z, yaw; ``depth/<frame>.png`` (16-bit) or ``.npy``;
     optional ``labels/<frame>.png``, ``rgb/<frame>.png``). A frame whose depth file is missing
     replays as a frame without depth. Returns (frames: list of dicts, meta: dict)."""
@@ -326,7 +328,7 @@ def load_recording(path):
             if opt in z.files:
                 f[opt] = z[opt][i]
         frames.append(f)
-    meta = {k: z[k].tolist() for k in ("origin", "budget", "camera_height", "depth_scale") if k in z.files}
+    meta = {k: z[k].tolist() for k in META if k in z.files}
     return frames, meta
 
 
@@ -370,7 +372,7 @@ def _load_folder(path):
              "frame_index": i, "labels": image("labels", i, cv2.IMREAD_UNCHANGED),
              "rgb": image("rgb", i, cv2.IMREAD_COLOR)}
         frames.append(f)
-    meta = {n: spec[n] for n in ("origin", "budget", "camera_height", "depth_scale") if n in spec}
+    meta = {n: spec[n] for n in META if n in spec}
     return frames, meta
 
 
@@ -443,7 +445,7 @@ def write_video(path, pictures, fps=10):
 
 def _explorer_from_args(a, meta):
     kw = dict(stairs=a.stairs, greedy=a.greedy, seed=a.seed)
-    for k in ("origin", "camera_height", "depth_scale"):
+    for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
     if "budget" in meta:

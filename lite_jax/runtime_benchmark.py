@@ -35,7 +35,8 @@ from envs.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, generate_
 from envs.world import WorldConfig  # noqa: E402
 from lite_jax.bundle import load_bundle  # noqa: E402
 from lite_jax.explorers import BASELINES  # noqa: E402
-from lite_jax.runtime import Explorer, free_ray_length  # noqa: E402
+from envs.semantic_map import free_ray_length  # noqa: E402
+from lite_jax.runtime import Explorer  # noqa: E402
 
 BUNDLES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bundles")
 
@@ -78,7 +79,7 @@ def main(argv=None):
     rows, results = [], []
     origin, k = jnp.asarray(rec["origin"]), jnp.asarray(rec["intrinsics"], jnp.float32)
     res = jnp.float32(world.cell_size)
-    max_dist = free_ray_length(W, rec["intrinsics"], world.range_m)
+    max_dist = free_ray_length((H, W), rec["intrinsics"], world.range_m, mfw.camera_pitch_deg)
     mapping = jax.jit(lambda d, lab, p: mfw.map_depth(d, lab, p, cell_pose(p, origin, res), origin, k,
                                                       max_dist))
     i = [0]

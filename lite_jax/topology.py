@@ -5,7 +5,7 @@ One implementation serves simulation (``jax.vmap`` over buildings) and a robot (
 
   fst = FloorStairTopology(TopologyConfig(...))
   topo = fst.init()
-  topo = fst.update(topo, pose, belief, stair_obs, coverage_ratio)   # every frame
+  topo = fst.update(topo, pose, belief, stair_obs, coverage_ratio, stair_z)   # every frame
   goal, stop = fst.choose_goal(topo, explorer_goal)                  # every decision
 
 Units and frames. Maps are the M x M global grid (cells of ``cell_size`` m, indexed [row, col]),
@@ -22,6 +22,8 @@ routes through them to the nearest floor with work left; GoingToStair with no st
 AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
 OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
 seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it;
+stair cells close together are one stair and, where the stair's heights are known (a depth
+camera's points, ``stair_z``) and rise, its run is along their gradient (``fit_rectangle``);
 a non-finite pose leaves the topology as it was (``pose_ok``
 False).
 """
@@ -64,6 +66,9 @@ class TopologyConfig:
     on_stair_frames: int = 400      # OnStair frames before giving up (Cond 3 forced)
     arrive_frames: int = 50         # frames after leaving a stair to identify the floor, else a failed attempt
     max_fails: int = 2              # failed attempts before a stair is unreachable
+    min_flight_slope: float = 0.2   # m/m: stair heights rising at least this steeply give the run's axis
+    stair_join_m: float = 0.3       # stair cells this close are one stair (a flight going down, seen
+                                    # from its top, shows each tread's front only: a strip per tread)
 
     def __post_init__(self):
         checks = [
@@ -86,7 +91,9 @@ class Topology:
     z: jnp.ndarray                # float32 [F] floor height (m)
     belief: jnp.ndarray           # uint8 [F, M, M] EXPLORED | OBSTACLE | VISITED (envs.sensor)
     stair_map: jnp.ndarray        # bool [F, M, M] l_t: stair cells seen on the floor
+    stair_z: jnp.ndarray          # float32 [F, M, M] world z of the stair seen in each cell (NaN: none / unknown)
     climb_map: jnp.ndarray        # bool [M, M] cells of the stair being climbed seen from on it (OnStair)
+    climb_z: jnp.ndarray          # float32 [M, M] their z
     stair_cells: jnp.ndarray      # int32 [F] stair map cells when its edges were last refreshed
     explored_cells: jnp.ndarray   # int32 [F]
     last_gain_frame: jnp.ndarray  # int32 [F] frame of the last new explored cell
@@ -97,9 +104,9 @@ class Topology:
     floor_a: jnp.ndarray          # int32 [S] floor it was seen from (-1: no edge)
     floor_b: jnp.ndarray          # int32 [S] floor it led to (-1 until traversed)
     centre: jnp.ndarray           # float32 [S, 2] c_k (row, col)
-    axis: jnp.ndarray             # float32 [S, 2] unit vector along the run (the long side)
-    half_len: jnp.ndarray         # float32 [S] half the long side
-    half_wid: jnp.ndarray         # float32 [S] half the short side (entrance / exit)
+    axis: jnp.ndarray             # float32 [S, 2] unit vector along the run
+    half_len: jnp.ndarray         # float32 [S] half the rectangle along the run
+    half_wid: jnp.ndarray         # float32 [S] half its width (the entrance / exit side)
     cells: jnp.ndarray            # int32 [S] cells of the component the rectangle was fitted to
     entrance: jnp.ndarray         # float32 [S] entrance side along axis (+1 / -1), set on entering
     visited: jnp.ndarray          # bool [S]
@@ -142,9 +149,13 @@ def rectangle_from_moments(n, centre, a, b, d):
     return Rect(centre, axis, half(mean + dev), half(mean - dev), n.astype(jnp.int32))
 
 
-def fit_rectangle(mask):
+def fit_rectangle(mask, z=None, min_rise=math.inf):
     """The rectangle of stair component(s) ``mask`` bool [..., h, w]: c_k is the paper's mean of its
-    cells (cell centres at +0.5), the axes those of its 2x2 covariance."""
+    cells (cell centres at +0.5), the axes those of its 2x2 covariance. With heights ``z`` [h, w]
+    (world z, NaN unknown) rising at least ``min_rise`` (m per cell) over the cells that have
+    them, the run is along their gradient instead (a least-squares plane) and the extents are
+    the cells' spread along and across it: the top of a flight seen from above is a strip across
+    the run, longer than deep, whose long side is its width."""
     h, w = mask.shape[-2:]
     m = mask.astype(jnp.float32)
     r = jnp.arange(h, dtype=jnp.float32) + 0.5
@@ -156,17 +167,45 @@ def fit_rectangle(mask):
     dr = r[:, None] - cr[..., None, None]
     dc = c[None, :] - cc[..., None, None]
     mom = lambda x: jnp.sum(m * x, (-2, -1)) / nn
-    return rectangle_from_moments(n, jnp.stack([cr, cc], -1), mom(dr * dr), mom(dr * dc), mom(dc * dc))
+    a, b, d = mom(dr * dr), mom(dr * dc), mom(dc * dc)
+    rect = rectangle_from_moments(n, jnp.stack([cr, cc], -1), a, b, d)
+    if z is None:
+        return rect
+    known = mask & jnp.isfinite(z)
+    k = known.astype(jnp.float32)
+    nk = jnp.maximum(jnp.sum(k, (-2, -1)), 1.0)
+    zk = jnp.where(known, z, 0.0)
+    kmom = lambda x: jnp.sum(k * x, (-2, -1)) / nk
+    kr, kc, kz = kmom(r[:, None]), kmom(c[None, :]), kmom(zk)
+    er, ec = r[:, None] - kr[..., None, None], c[None, :] - kc[..., None, None]
+    ez = zk - kz[..., None, None]
+    ka, kb, kd = kmom(er * er), kmom(er * ec), kmom(ec * ec)
+    sr, sc = kmom(er * ez), kmom(ec * ez)
+    det = ka * kd - kb * kb
+    safe = jnp.where(det > 1e-3, det, 1.0)
+    g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[..., None]   # dz / d(row, col)
+    rise = jnp.sqrt(jnp.sum(g * g, -1))
+    use = (det > 1e-3) & (rise >= min_rise)
+    u = g / jnp.maximum(rise, 1e-9)[..., None]
+    var = lambda ur, uc: ur * ur * a + 2 * ur * uc * b + uc * uc * d
+    half = lambda lam: jnp.sqrt(3 * jnp.maximum(lam, 0.0) + 0.25)
+    along = Rect(rect.centre, u, half(var(u[..., 0], u[..., 1])), half(var(-u[..., 1], u[..., 0])), rect.cells)
+    pick = lambda x, y: jnp.where(use[..., None] if x.ndim > use.ndim else use, x, y)
+    return jax.tree.map(pick, along, rect)
 
 
-def stair_instances(stair_map, K, min_cells):
-    """The 8-connected components of a stair map with at least ``min_cells`` cells, as rectangles:
-    the first K in raster order of their first cell (``cells`` 0: none)."""
-    lab = frontier.frontier_clusters(stair_map)                  # labelled by their first cell
+def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
+    """The components of a stair map with at least ``min_cells`` cells, as rectangles
+    (``fit_rectangle``, with the heights ``z``): cells 8-connected once the map is grown by ``join``
+    cells (so gaps up to 2 x join cells are bridged); the first K in raster order of the grown
+    component's first cell (``cells`` 0: none)."""
+    grown = stair_map if join == 0 else jax.lax.reduce_window(
+        stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
+    lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
     n = lab.size
     size = jax.ops.segment_sum(jnp.ones(n, jnp.int32), jnp.where(lab >= 0, lab, n).reshape(-1), n + 1)[:n]
     rep = jnp.nonzero(size >= max(min_cells, 1), size=K, fill_value=n)[0]
-    return fit_rectangle(lab[None] == rep[:, None, None])
+    return fit_rectangle(lab[None] == rep[:, None, None], z, min_rise)
 
 
 def along_across(p, centre, axis):
@@ -281,7 +320,8 @@ class FloorStairTopology:
         return Topology(
             seen=jnp.zeros(F, bool), z=jnp.zeros(F, jnp.float32),
             belief=jnp.zeros((F, M, M), jnp.uint8), stair_map=jnp.zeros((F, M, M), bool),
-            climb_map=jnp.zeros((M, M), bool),
+            stair_z=jnp.full((F, M, M), jnp.nan, jnp.float32),
+            climb_map=jnp.zeros((M, M), bool), climb_z=jnp.full((M, M), jnp.nan, jnp.float32),
             stair_cells=i32(0, F),
             explored_cells=i32(0, F), last_gain_frame=i32(0, F), frames_on_floor=i32(0, F),
             done=jnp.zeros(F, bool),
@@ -296,7 +336,7 @@ class FloorStairTopology:
             best_dist=jnp.float32(jnp.inf), stall=i32(0),
             pose_ok=jnp.bool_(True), overflow=jnp.bool_(False))
 
-    def update(self, topo, pose, belief, stair_obs, coverage_ratio=-1.0):
+    def update(self, topo, pose, belief, stair_obs, coverage_ratio=-1.0, stair_z=None):
         """One frame of Algorithm 1 (lines 4-18) with Algorithm 2's transition.
 
         ``pose`` (row, col, z, yaw); ``belief`` uint8 [M, M] and ``stair_obs`` bool [M, M] (l_t's
@@ -304,12 +344,17 @@ class FloorStairTopology:
         are OR-ed into the current node while z is within floor_tol_m of its height (not on a
         stair), and the node's map, ``topo.belief[topo.floor]``, is the one to explore;
         ``coverage_ratio`` that floor's explored ratio where the explorable area is known
-        (simulation), else negative. Returns the new topology.
+        (simulation), else negative; ``stair_z`` float32 [M, M] the world z of the stair seen in
+        ``stair_obs``' cells (a depth camera's points; NaN or None: unknown). Returns the new
+        topology.
         """
         pose = jnp.asarray(pose, jnp.float32)
         ok = jnp.all(jnp.isfinite(pose))
+        stair_obs = jnp.asarray(stair_obs, bool)
+        stair_z = jnp.full(stair_obs.shape, jnp.nan, jnp.float32) if stair_z is None else \
+            jnp.where(stair_obs, jnp.asarray(stair_z, jnp.float32), jnp.nan)
         new = self._step(topo, jnp.where(ok, pose, topo.pose), jnp.asarray(belief, jnp.uint8),
-                         jnp.asarray(stair_obs, bool), jnp.asarray(coverage_ratio, jnp.float32))
+                         stair_obs, stair_z, jnp.asarray(coverage_ratio, jnp.float32))
         held = replace(topo, frame=topo.frame + 1, pose_ok=jnp.bool_(False))
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, held)
 
@@ -329,13 +374,13 @@ class FloorStairTopology:
         return goal, topo.state == ALL_EXPLORED
 
     # --- the pieces of one frame ---
-    def _step(self, topo, pose, belief, stair_obs, coverage):
+    def _step(self, topo, pose, belief, stair_obs, stair_z, coverage):
         state0 = topo.state
         topo = self._identify_floor(topo, pose[2])
         on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
-        topo = self._map(topo, belief, stair_obs, on_floor)
+        topo = self._map(topo, belief, stair_obs, stair_z, on_floor)
         topo = self._grow_edges(topo, on_floor, pose[:2])
-        topo = self._grow_climbed(topo, stair_obs)
+        topo = self._grow_climbed(topo, stair_obs, stair_z)
         topo = self._transition(topo, pose[:2], coverage)
         return replace(topo, frame=topo.frame + 1, pose=pose, pose_ok=jnp.bool_(True),
                        frames_in_state=jnp.where(topo.state == state0, topo.frames_in_state + 1, 0))
@@ -379,15 +424,17 @@ class FloorStairTopology:
             floor_votes=jnp.where(switch, 0, votes),
             overflow=topo.overflow | ((votes >= c.floor_confirm) & ~fits))
 
-    def _map(self, topo, belief, stair_obs, on_floor):
-        """Merge the frame's maps into the current node (only when z is at its height)."""
+    def _map(self, topo, belief, stair_obs, stair_z, on_floor):
+        """Merge the frame's maps into the current node (only when z is at its height); a stair
+        cell's z is the latest seen."""
         f = topo.floor
         here = (jnp.arange(topo.belief.shape[0]) == f)[:, None, None] & on_floor
         belief = jnp.where(here, topo.belief | belief, topo.belief)   # a select, not a scatter:
         stair_map = topo.stair_map | (here & stair_obs)              # fast under vmap
+        stair_z = jnp.where(here & jnp.isfinite(stair_z), stair_z, topo.stair_z)
         n = jnp.sum((belief[f] & EXPLORED) > 0, dtype=jnp.int32)
         gained = n > topo.explored_cells[f]
-        return replace(topo, belief=belief, stair_map=stair_map,
+        return replace(topo, belief=belief, stair_map=stair_map, stair_z=stair_z,
                        explored_cells=topo.explored_cells.at[f].set(n),
                        last_gain_frame=topo.last_gain_frame.at[f].set(
                            jnp.where(gained, topo.frame, topo.last_gain_frame[f])))
@@ -407,7 +454,8 @@ class FloorStairTopology:
         may = on_floor & (topo.state != ALL_EXPLORED) & (cells != topo.stair_cells[f])
 
         def grow(topo):
-            inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells)
+            inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells, topo.stair_z[f],
+                                   c.min_flight_slope * c.cell_size, round(c.stair_join_m / c.cell_size / 2))
 
             def body(k, e):
                 rect, valid, fa, fb, overflow = e
@@ -441,7 +489,7 @@ class FloorStairTopology:
 
         return jax.lax.cond(may, grow, lambda t: t, topo)
 
-    def _grow_climbed(self, topo, stair_obs):
+    def _grow_climbed(self, topo, stair_obs, stair_z):
         """OnStair: the stair being climbed is refitted to the cells seen of it, those of the floor
         left inside its rectangle (grown by match_margin) and those seen from on it in its strip
         (the rectangle's width grown by match_margin, past its entrance end): the axis and width
@@ -462,9 +510,13 @@ class FloorStairTopology:
         exit_dir = -topo.entrance[s] * old.axis
         along, across = along_across(rc, old.centre, exit_dir)          # along: towards the exit
         strip = (jnp.abs(across) <= old.half_wid + c.match_margin) & (along >= -old.half_len)
-        climb = topo.climb_map | (on & stair_obs & strip)
-        seen = climb | (topo.stair_map[jnp.maximum(topo.floor, 0)] & inside_rectangle(rc, old, c.match_margin))
-        fit = fit_rectangle(seen)
+        new = on & stair_obs & strip
+        climb = topo.climb_map | new
+        climb_z = jnp.where(new & jnp.isfinite(stair_z), stair_z, topo.climb_z)
+        f = jnp.maximum(topo.floor, 0)
+        seen = climb | (topo.stair_map[f] & inside_rectangle(rc, old, c.match_margin))
+        fit = fit_rectangle(seen, jnp.where(climb, climb_z, topo.stair_z[f]),
+                            c.min_flight_slope * c.cell_size)
         turn = jnp.dot(fit.axis, old.axis)
         axis = jnp.where(jnp.abs(turn) >= math.sqrt(0.5), jnp.where(turn < 0, -fit.axis, fit.axis), old.axis)
         t, _ = along_across(rc, fit.centre, axis)
@@ -477,7 +529,7 @@ class FloorStairTopology:
                      jnp.maximum(old.cells, (4 * hl * hw).astype(jnp.int32)))
         rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(on & (fit.cells >= c.min_stair_cells), v, a[s])),
                             edge_rects(topo), refit)
-        return replace(topo, climb_map=climb, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
+        return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                        half_wid=rect.half_wid, cells=rect.cells)
 
     def _transition(self, topo, rc, coverage):

@@ -58,7 +58,8 @@ def test_a_recorded_episode_replays_to_the_same_decisions(sim, recording):
     states = set(rec["state"].tolist())
     assert {0, 2}.issubset(states) and rec["floor"].max() == 1   # it climbed to the other floor
     ex = Explorer(WORLD, "nearest_frontier", stairs="ground_truth", origin=rec["origin"],
-                  max_frames=int(rec["budget"]), camera_height=float(rec["camera_height"]))
+                  max_frames=int(rec["budget"]), camera_height=float(rec["camera_height"]),
+                  camera_pitch_deg=float(rec["camera_pitch_deg"]))
     ds = replay_decisions(ex, rec)
     assert_same(ds, rec)
     assert ds[0].new_goal and sum(d.new_goal for d in ds) >= len(ds) // WORLD.frames_per_goal // 2

@@ -1,6 +1,7 @@
 """The floor-stair topology (lite_jax/topology.py): kernels against numpy references, Algorithm 2's
 transitions on scripted sequences, the switcher's goals, and the cases that must not break it."""
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -24,17 +25,28 @@ GOAL = jax.jit(FST.choose_goal)
 
 
 # --- numpy references ----------------------------------------------------------------------------
-def fit_rectangle_np(mask):
+def fit_rectangle_np(mask, z=None, min_rise=np.inf):
     r, c = np.nonzero(mask)
     p = np.stack([r + 0.5, c + 0.5], 1)
     centre = p.mean(0)
     d = p - centre
     lam, v = np.linalg.eigh(d.T @ d / len(p))
-    return centre, v[:, 1], np.sqrt(3 * lam[1] + 0.25), np.sqrt(3 * lam[0] + 0.25)
+    moments = centre, v[:, 1], np.sqrt(3 * lam[1] + 0.25), np.sqrt(3 * lam[0] + 0.25)
+    if z is None:
+        return moments
+    known = np.isfinite(z[r, c])                    # a plane z = g . (row, col) + z0 by least squares
+    g = np.linalg.lstsq(np.c_[p[known], np.ones(known.sum())], z[r, c][known], rcond=None)[0][:2]
+    if np.linalg.norm(g) < min_rise:
+        return moments
+    u = g / np.linalg.norm(g)
+    spread = lambda e: np.sqrt(3 * np.mean((d @ e) ** 2) + 0.25)
+    return centre, u, spread(u), spread(np.array([-u[1], u[0]]))
 
 
-def stair_instances_np(stair_map, K, min_cells):
-    lab, n = ndimage.label(stair_map, structure=np.ones((3, 3)))   # labels in raster order
+def stair_instances_np(stair_map, K, min_cells, join=0):
+    grown = ndimage.binary_dilation(stair_map, np.ones((2 * join + 1,) * 2)) if join else stair_map
+    lab, n = ndimage.label(grown, structure=np.ones((3, 3)))       # labels in raster order
+    lab[~stair_map] = 0
     sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
     big = [i for i in range(n) if sizes[i] >= min_cells][:K]
     return [(sizes[i],) + fit_rectangle_np(lab == i + 1) for i in big]
@@ -98,15 +110,46 @@ def test_fit_rectangle_matches_numpy(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
+def test_fit_rectangle_with_heights_matches_numpy(seed):
+    """A flight's cells with their heights (rising along a random run, NaN where unknown): the run
+    is the heights' gradient, also where the cells seen are a strip across it (the top treads
+    seen from above: the moments alone take its width for the run)."""
+    rng = np.random.default_rng(seed)
+    fit = jax.jit(T.fit_rectangle)
+    rr, cc = np.mgrid[:M, :M] + 0.5
+    for _ in range(4):
+        th = rng.uniform(-np.pi, np.pi)
+        run, side = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+        p = np.stack([rr, cc], -1) - (M / 2 + rng.uniform(-3, 3, 2))
+        along, across = p @ run, p @ side
+        m = (np.abs(along) < rng.uniform(2.5, 5)) & (np.abs(across) < 12)           # 5-10 x 24
+        z = (3.0 + 0.17 * np.floor(along / 5.1)).astype(np.float32)            # 0.17 m per 5.1 cells
+        z[rng.random(z.shape) < 0.2] = np.nan
+        got = fit(jnp.asarray(m), jnp.asarray(z), 0.2 * 0.05)
+        cen, ax, hl, hw = fit_rectangle_np(m, z, 0.2 * 0.05)
+        assert abs(float(np.dot(ax, run))) > 0.99 and abs(float(np.dot(got.axis, ax))) > 1 - 1e-4
+        assert hl < hw                                                     # deeper than long: a strip
+        np.testing.assert_allclose(got.centre, cen, atol=1e-3)
+        np.testing.assert_allclose([got.half_len, got.half_wid], [hl, hw], atol=1e-2)
+        assert abs(float(np.dot(T.fit_rectangle(jnp.asarray(m)).axis, run))) < 0.2
+        flat = fit(jnp.asarray(m), jnp.full(m.shape, 3.0), 0.2 * 0.05)     # a landing: no slope
+        assert abs(float(np.dot(flat.axis, run))) < 0.2
+
+
+@pytest.mark.parametrize("seed", range(3))
 def test_stair_instances_match_numpy(seed):
     rng = np.random.default_rng(seed)
     m = np.zeros((M, M), bool)
     for _ in range(rng.integers(2, 5)):
         m |= rotated_rect_mask(rng)
     m |= rng.random(m.shape) > 0.99                       # specks
-    for K in (CFG.S, 2):
-        got = jax.jit(T.stair_instances, static_argnums=(1, 2))(jnp.asarray(m), K, CFG.min_stair_cells)
-        ref = stair_instances_np(m, K, CFG.min_stair_cells)
+    m &= (np.arange(M) % 5 < 2)[:, None] | (rng.random() < 0.5)   # treads' fronts only, or whole
+    for K, join in ((CFG.S, 0), (2, 0), (CFG.S, 3)):
+        got = jax.jit(T.stair_instances, static_argnums=(1, 2, 5))(jnp.asarray(m), K, CFG.min_stair_cells,
+                                                                   None, math.inf, join)
+        ref = stair_instances_np(m, K, CFG.min_stair_cells, join)
+        if join:                                           # the strips of one stair are joined
+            assert len(ref) <= len(stair_instances_np(m, CFG.S, CFG.min_stair_cells))
         n = len(ref)
         assert (np.asarray(got.cells[:n]) == [r[0] for r in ref]).all() and (got.cells[n:] == 0).all()
         for k, (_, cen, ax, hl, hw) in enumerate(ref):
