@@ -501,6 +501,10 @@ class FloorStairTopology:
         shrinks (the agent entered it: its old ends and width are kept where the cells seen reach
         less far), the entrance stays on the side it was, and an axis more than 45 degrees off
         the old one (a short part seen, as wide as long) is not taken."""
+        on = (topo.state == ON_STAIR) & (topo.stair >= 0)
+        return jax.lax.cond(on, lambda t: self._refit_climbed(t, stair_obs, stair_z), lambda t: t, topo)
+
+    def _refit_climbed(self, topo, stair_obs, stair_z):
         c = self.config
         on = (topo.state == ON_STAIR) & (topo.stair >= 0)
         s = jnp.maximum(topo.stair, 0)
