@@ -82,6 +82,11 @@ class MultiFloorWorld:
             raise ValueError(f"MultiFloorWorld: sensing is {sensing!r}; expected one of {SENSING}")
         if sensing == "depth" and model is None:
             raise ValueError("MultiFloorWorld: sensing='depth' needs model (envs.depth.scene_model)")
+        if not (np.isfinite(camera_pitch_deg) and abs(camera_pitch_deg) < 90):
+            raise ValueError(f"MultiFloorWorld: camera_pitch_deg is {camera_pitch_deg!r}; expected degrees "
+                             "down from level, in (-90, 90)")
+        if not (np.isfinite(camera_height) and camera_height > 0):
+            raise ValueError(f"MultiFloorWorld: camera_height is {camera_height!r}; expected metres > 0")
         if (tc.M, tc.cell_size) != (wc.M, wc.cell_size):
             raise ValueError(f"MultiFloorWorld: topology M={tc.M}, cell_size={tc.cell_size} differ "
                              f"from the world's M={wc.M}, cell_size={wc.cell_size}")

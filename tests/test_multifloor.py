@@ -232,6 +232,14 @@ def test_cli_multi_floor_writes_every_output(tmp_path):
         ev.main(["--multi-floor", "--methods", "random", "--rows", str(tmp_path / "b.md")])
 
 
+@pytest.mark.parametrize("kw, says", [(dict(camera_pitch_deg=95.0), "camera_pitch_deg is 95.0"),
+                                      (dict(camera_pitch_deg=float("nan")), "camera_pitch_deg is nan"),
+                                      (dict(camera_height=0.0), "camera_height is 0.0")])
+def test_a_bad_camera_mount_is_refused(kw, says):
+    with pytest.raises(ValueError, match=says):
+        MultiFloorWorld(WORLD, **kw)
+
+
 def test_kept_window_moves_to_an_agent_that_stood_still(buildings):
     """GoingToStair keeps the planning window and field for the same goal while the agent moves;
     one that stood still over a decision gets a window around it (the way round may lie outside
