@@ -82,9 +82,15 @@ def frontier_clusters(mask):
     return jnp.where(mask, lab, -1)
 
 
+def cluster_sizes(lab):
+    """int32 [n]: cells of each label of ``frontier_clusters``' labels (flattened), at the label's
+    flat index (0 where no component is labelled)."""
+    lab = lab.reshape(-1)
+    n = lab.shape[0]
+    return jnp.zeros(n + 1, jnp.int32).at[jnp.where(lab >= 0, lab, n)].add(1)[:n]
+
+
 def frontier_regions(mask, min_cells):
     """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells."""
-    lab = frontier_clusters(mask).reshape(-1)
-    n = lab.shape[0]
-    size = jnp.zeros(n + 1, jnp.int32).at[jnp.where(lab >= 0, lab, n)].add(1)
-    return mask & (size[jnp.maximum(lab, 0)] >= min_cells).reshape(mask.shape)
+    lab = frontier_clusters(mask)
+    return mask & (cluster_sizes(lab)[jnp.maximum(lab, 0)] >= min_cells)

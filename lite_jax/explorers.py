@@ -87,7 +87,7 @@ def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
         d = geodesic_from_agent(b, world, sweeps).reshape(-1)
         n = L * L
         seg = jnp.where(lab >= 0, lab, n)
-        size = jax.ops.segment_sum(jnp.ones(n), seg, n + 1)[:n]
+        size = frontier.cluster_sizes(lab)
         rr = (jnp.arange(n) // L).astype(jnp.float32)
         cc = (jnp.arange(n) % L).astype(jnp.float32)
         cr = jax.ops.segment_sum(rr, seg, n + 1)[:n] / jnp.maximum(size, 1)

@@ -70,6 +70,16 @@ class TopologyConfig:
     stair_join_m: float = 0.3       # stair cells this close are one stair (a flight going down, seen
                                     # from its top, shows each tread's front only: a strip per tread)
 
+    @property
+    def min_rise(self):
+        """min_flight_slope in m per cell."""
+        return self.min_flight_slope * self.cell_size
+
+    @property
+    def join_cells(self):
+        """Cells a stair map is grown by before its components are taken (``stair_join_m`` / 2)."""
+        return round(self.stair_join_m / self.cell_size / 2)
+
     def __post_init__(self):
         checks = [
             (self.F >= 1 and self.S >= 1 and self.M >= 8, "need F >= 1, S >= 1, M >= 8", "F"),
@@ -145,8 +155,12 @@ def rectangle_from_moments(n, centre, a, b, d):
     theta = 0.5 * jnp.arctan2(2 * b, a - d)            # the major eigenvector's angle from +row
     axis = jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1)
     mean, dev = (a + d) / 2, jnp.sqrt(((a - d) / 2) ** 2 + b ** 2)
-    half = lambda lam: jnp.sqrt(3 * jnp.maximum(lam, 0.0) + 0.25)
-    return Rect(centre, axis, half(mean + dev), half(mean - dev), n.astype(jnp.int32))
+    return Rect(centre, axis, half_extent(mean + dev), half_extent(mean - dev), n.astype(jnp.int32))
+
+
+def half_extent(var):
+    """Half the side of a rasterised rectangle whose cell centres spread with variance ``var``."""
+    return jnp.sqrt(3 * jnp.maximum(var, 0.0) + 0.25)
 
 
 def fit_rectangle(mask, z=None, min_rise=math.inf):
@@ -188,8 +202,8 @@ def fit_rectangle(mask, z=None, min_rise=math.inf):
     use = (det > 1e-3) & (rise >= min_rise)
     u = g / jnp.maximum(rise, 1e-9)[..., None]
     var = lambda ur, uc: ur * ur * a + 2 * ur * uc * b + uc * uc * d
-    half = lambda lam: jnp.sqrt(3 * jnp.maximum(lam, 0.0) + 0.25)
-    along = Rect(rect.centre, u, half(var(u[..., 0], u[..., 1])), half(var(-u[..., 1], u[..., 0])), rect.cells)
+    along = Rect(rect.centre, u, half_extent(var(u[..., 0], u[..., 1])),
+                 half_extent(var(-u[..., 1], u[..., 0])), rect.cells)
     pick = lambda x, y: jnp.where(use[..., None] if x.ndim > use.ndim else use, x, y)
     return jax.tree.map(pick, along, rect)
 
@@ -203,8 +217,7 @@ def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
         stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
     lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
     n = lab.size
-    size = jax.ops.segment_sum(jnp.ones(n, jnp.int32), jnp.where(lab >= 0, lab, n).reshape(-1), n + 1)[:n]
-    rep = jnp.nonzero(size >= max(min_cells, 1), size=K, fill_value=n)[0]
+    rep = jnp.nonzero(frontier.cluster_sizes(lab) >= max(min_cells, 1), size=K, fill_value=n)[0]
     return fit_rectangle(lab[None] == rep[:, None, None], z, min_rise)
 
 
@@ -455,7 +468,7 @@ class FloorStairTopology:
 
         def grow(topo):
             inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells, topo.stair_z[f],
-                                   c.min_flight_slope * c.cell_size, round(c.stair_join_m / c.cell_size / 2))
+                                   c.min_rise, c.join_cells)
 
             def body(k, e):
                 rect, valid, fa, fb, overflow = e
@@ -506,21 +519,19 @@ class FloorStairTopology:
 
     def _refit_climbed(self, topo, stair_obs, stair_z):
         c = self.config
-        on = (topo.state == ON_STAIR) & (topo.stair >= 0)
-        s = jnp.maximum(topo.stair, 0)
+        s = topo.stair
         M = topo.climb_map.shape[0]
         rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
         old = jax.tree.map(lambda a: a[s], edge_rects(topo))
         exit_dir = -topo.entrance[s] * old.axis
         along, across = along_across(rc, old.centre, exit_dir)          # along: towards the exit
         strip = (jnp.abs(across) <= old.half_wid + c.match_margin) & (along >= -old.half_len)
-        new = on & stair_obs & strip
+        new = stair_obs & strip
         climb = topo.climb_map | new
         climb_z = jnp.where(new & jnp.isfinite(stair_z), stair_z, topo.climb_z)
         f = jnp.maximum(topo.floor, 0)
         seen = climb | (topo.stair_map[f] & inside_rectangle(rc, old, c.match_margin))
-        fit = fit_rectangle(seen, jnp.where(climb, climb_z, topo.stair_z[f]),
-                            c.min_flight_slope * c.cell_size)
+        fit = fit_rectangle(seen, jnp.where(climb, climb_z, topo.stair_z[f]), c.min_rise)
         turn = jnp.dot(fit.axis, old.axis)
         axis = jnp.where(jnp.abs(turn) >= math.sqrt(0.5), jnp.where(turn < 0, -fit.axis, fit.axis), old.axis)
         t, _ = along_across(rc, fit.centre, axis)
@@ -531,7 +542,7 @@ class FloorStairTopology:
         hl, hw = (hi - lo) / 2, jnp.maximum(fit.half_wid, old.half_wid)
         refit = Rect(fit.centre + axis * (lo + hi) / 2, axis, hl, hw,
                      jnp.maximum(old.cells, (4 * hl * hw).astype(jnp.int32)))
-        rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(on & (fit.cells >= c.min_stair_cells), v, a[s])),
+        rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(fit.cells >= c.min_stair_cells, v, a[s])),
                             edge_rects(topo), refit)
         return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                        half_wid=rect.half_wid, cells=rect.cells)

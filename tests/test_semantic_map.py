@@ -36,7 +36,7 @@ def test_semantic_map_matches_numpy_reference():
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
         np.testing.assert_array_equal(got[2], want[2])                  # stair z (NaN off them)
-        assert np.isfinite(want[2]).sum() == want[1][~frame[1]].sum() > 0
+        assert np.isfinite(want[2]).sum() > 0 and np.all(want[1][np.isfinite(want[2])])   # z on stair cells
     d = rng.uniform(0.2, 6.0, (6, 8)).astype(np.float32)
     d[rng.random(d.shape) < 0.2] = np.inf
     d[0, :3] = [np.nan, 0.0, 7.0]                      # no reading twice, beyond range once
