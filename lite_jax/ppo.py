@@ -26,6 +26,10 @@ class PPOConfig:
     clip_eps: float = 0.2
     vf_coef: float = 0.5
     ent_coef: float = 0.001
+    # A success (CR > success_coverage) starts the next floor at once (the paper). False: it ends
+    # the return, so finishing a floor forgoes the frontier reward of the frames left. True: the
+    # return runs on into the next floor (only the frame budget's end cuts it), so finishing early pays.
+    success_continues: bool = False
 
 
 @pytree_dataclass
@@ -42,6 +46,21 @@ def init_train_state(world, policy, optimiser, env_params, cfg, key):
     k_env, key = jax.random.split(key)
     obs, env_state = jax.vmap(world.reset, (0, None))(jax.random.split(k_env, cfg.num_envs), env_params)
     return TrainState(policy, optimiser.init(policy), env_state, obs, key, jnp.int32(0))
+
+
+def gae(reward, value, cut, last_value, gamma, lam):
+    """Generalised advantage estimation over [T, ...] rewards and values (``lax.scan`` in reverse).
+    ``cut[t]``: the return ends after step t (its next value is not bootstrapped). Returns
+    (advantages, returns)."""
+    def body(carry, t):
+        adv, next_value = carry
+        r, v, c = t
+        nonterminal = 1.0 - c.astype(jnp.float32)
+        delta = r + gamma * next_value * nonterminal - v
+        adv = delta + gamma * lam * nonterminal * adv
+        return (adv, v), adv
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (reward, value, cut), reverse=True)
+    return adv, adv + value
 
 
 def evaluate(policy, obs):
@@ -88,23 +107,12 @@ def make_update(world, optimiser, cfg, mesh=None):
             goal = goal_from_sample(u, L)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
-            tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done,
+            tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
             return (env_state, obs2, key), tr
         (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None, T)
         return env_state, obs, key, traj
-
-    def gae(traj, last_value):
-        def body(carry, t):
-            adv, next_value = carry
-            nonterminal = 1.0 - t["done"].astype(jnp.float32)
-            delta = t["reward"] + cfg.gamma * next_value * nonterminal - t["value"]
-            adv = delta + cfg.gamma * cfg.gae_lambda * nonterminal * adv
-            return (adv, t["value"]), adv
-        _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value),
-                              {k: traj[k] for k in ("done", "reward", "value")}, reverse=True)
-        return adv, adv + traj["value"]
 
     def loss_fn(policy, batch):
         mean, log_std, value = evaluate(policy, batch["obs"])
@@ -124,7 +132,8 @@ def make_update(world, optimiser, cfg, mesh=None):
     def update(ts, env_params):
         env_state, obs, key, traj = rollout(ts, env_params)
         _, _, last_value = evaluate(ts.policy, obs)
-        adv, ret = gae(traj, last_value)
+        cut = traj["done"] & ~traj["success"] if cfg.success_continues else traj["done"]
+        adv, ret = gae(traj["reward"], traj["value"], cut, last_value, cfg.gamma, cfg.gae_lambda)
         data = dict(obs=traj["obs"], u=traj["u"], logp=traj["logp"], value=traj["value"],
                     adv=adv, ret=ret)   # leaves [T, n_local, ...]
 

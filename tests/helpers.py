@@ -53,4 +53,4 @@ class GoalBandit:
     def step(self, key, state, action, params):
         r = -jnp.linalg.norm(action - (state.target + 0.5)) / self.config.L
         obs, new = self.reset(key, params)
-        return obs, new, r, jnp.bool_(True), {"coverage_ratio": -r}
+        return obs, new, r, jnp.bool_(True), {"coverage_ratio": -r, "success": jnp.bool_(False)}

@@ -8,7 +8,7 @@ from lite_jax import checkpoint
 from lite_jax.config import load_config
 from lite_jax.optim import adamw
 from lite_jax.policies import make_policy
-from lite_jax.ppo import PPOConfig, init_train_state, make_update
+from lite_jax.ppo import PPOConfig, gae, init_train_state, make_update
 from tests.helpers import GoalBandit
 
 
@@ -26,6 +26,31 @@ def test_ppo_learns_a_tiny_task():
     assert np.mean(rewards[:3]) < -0.35
     assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15   # clearly learned where the target is
     assert int(ts.frames) == 40 * 64 * 4
+
+
+def gae_numpy(reward, value, cut, last_value, gamma, lam):
+    adv, a, nxt = np.zeros_like(reward), 0.0, last_value
+    for t in reversed(range(len(reward))):
+        keep = 0.0 if cut[t] else 1.0
+        a = reward[t] + gamma * nxt * keep - value[t] + gamma * lam * keep * a
+        adv[t], nxt = a, value[t]
+    return adv, adv + value
+
+
+def test_gae_matches_numpy_and_a_success_that_continues_bootstraps():
+    rng = np.random.default_rng(0)
+    T, B = 12, 5
+    r, v = rng.normal(size=(T, B)).astype(np.float32), rng.normal(size=(T, B)).astype(np.float32)
+    last, cut = rng.normal(size=B).astype(np.float32), rng.random((T, B)) < 0.3
+    adv, ret = gae(r, v, cut, last, 0.99, 0.95)
+    for b in range(B):
+        ref_adv, ref_ret = gae_numpy(r[:, b], v[:, b], cut[:, b], last[b], 0.99, 0.95)
+        np.testing.assert_allclose(np.asarray(adv)[:, b], ref_adv, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ret)[:, b], ref_ret, rtol=1e-5, atol=1e-5)
+    # an uncut step sees the next step's value: the advantage differs from the cut one by gamma V'
+    uncut, _ = gae(r, v, np.zeros_like(cut), last, 0.99, 0.0)
+    cut_all, _ = gae(r, v, np.ones_like(cut), last, 0.99, 0.0)
+    np.testing.assert_allclose(np.asarray(uncut - cut_all)[:-1], 0.99 * v[1:], rtol=1e-5, atol=1e-5)
 
 
 def test_checkpoint_round_trips_exactly(tmp_path):
