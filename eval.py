@@ -47,7 +47,7 @@ from lite_jax import checkpoint, report
 from lite_jax.bundle import BundleError, load_bundle
 from lite_jax.explorers import BASELINES
 from lite_jax.policies import POLICIES, make_policy
-from lite_jax.rollout import policy_goals, record_episodes
+from lite_jax.rollout import learned_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
@@ -377,6 +377,9 @@ def main(argv=None):
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
     ap.add_argument("--greedy", action="store_true",
                     help="learned policies give their mean goal instead of sampling (as in training)")
+    ap.add_argument("--snap", action="store_true",
+                    help="learned policies' goals move to the nearest frontier region of the local map "
+                    "(a post-process, not the paper's LITE-2D)")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch of floors over this many devices (0: all)")
     mf = ap.add_argument_group("multi-floor (Table III)")
@@ -417,8 +420,8 @@ def main(argv=None):
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
     methods = [BASELINES[m] for m in names] + [
-        (c.label + (" (mean goal)" if a.greedy else ""),
-         lambda world, c=c: policy_goals(c.policy, world.config.L, a.greedy)) for c in checkpoints]
+        (c.label + (" (mean goal)" if a.greedy else "") + (" + frontier snap" if a.snap else ""),
+         lambda world, c=c: learned_goals(c.policy, world, a.greedy, a.snap)) for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
     if a.multi_floor:

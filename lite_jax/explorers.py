@@ -45,6 +45,27 @@ def _cell_to_goal(idx, L):
     return jnp.stack([cidx, r]).astype(jnp.float32) + 0.5     # (x, y) = (col, row)
 
 
+def robot_cells(c):
+    """The robot's diameter (2 x agent_radius) in cells: the smallest frontier region that counts."""
+    return math.ceil(2 * c.agent_radius / c.cell_size)
+
+
+def frontier_snap(choose, world):
+    """``choose`` with each goal moved to the nearest (straight-line) cell of a frontier region at
+    least the robot's diameter in the local map; a goal stays where there is none. Not the paper's
+    LITE-2D: a post-process measured in RESULTS.md (the learned goals land metres from a frontier)."""
+    L, min_cells = world.config.L, robot_cells(world.config)
+    r, c = jnp.meshgrid(jnp.arange(L), jnp.arange(L), indexing="ij")
+
+    def one(goal, maps):
+        f = frontier.frontier_regions(frontier.frontier_edges(local_belief(maps)), min_cells)
+        d = jnp.where(f, (c + 0.5 - goal[0]) ** 2 + (r + 0.5 - goal[1]) ** 2, jnp.inf).reshape(-1)
+        k = jnp.argmin(d)
+        return jnp.where(jnp.isfinite(d[k]), _cell_to_goal(k, L), goal)
+
+    return lambda key, obs: jax.vmap(one)(choose(key, obs), obs.maps)
+
+
 def nearest_frontier(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
     """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``) of
     the frontier regions at least ``min_region_m`` long (default the robot's diameter, as there:
@@ -53,7 +74,7 @@ def nearest_frontier(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
     L = c.L
     sweeps = sweeps or world.P * 2
     min_d = min_dist_m / c.cell_size
-    min_cells = math.ceil((2 * c.agent_radius if min_region_m is None else min_region_m) / c.cell_size)
+    min_cells = robot_cells(c) if min_region_m is None else math.ceil(min_region_m / c.cell_size)
 
     def one(key, maps):
         b = local_belief(maps)

@@ -67,6 +67,16 @@ def policy_goals(policy, L, greedy=False):
     return choose
 
 
+def learned_goals(policy, world, greedy=False, snap=False):
+    """``policy_goals``, optionally through ``explorers.frontier_snap`` (eval.py's and the runtime's
+    learned explorer)."""
+    choose = policy_goals(policy, world.config.L, greedy)
+    if snap:
+        from lite_jax.explorers import frontier_snap
+        choose = frontier_snap(choose, world)
+    return choose
+
+
 def random_goals(L):
     """The random-goal explorer: the floor of every table."""
     def choose(key, obs):

@@ -90,15 +90,15 @@ class Explorer:
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
-                 origin=None, greedy=False, seed=0,
+                 origin=None, greedy=False, snap=False, seed=0,
                  topology_config=None, max_frames=2 ** 30, jump_m=1.0, depth_scale=1.0):
         # the robot's depth is mapped by map_depth; the world's own sensing is never called
         self.mfw = MultiFloorWorld(world_config, topology_config, "2d", camera_height=camera_height,
                                    camera_pitch_deg=camera_pitch_deg, known_coverage=False)
         c = self.mfw.config
         if policy is not None:
-            from lite_jax.rollout import policy_goals
-            self.explorer_name, choose = "policy", policy_goals(policy, c.L, greedy)
+            from lite_jax.rollout import learned_goals
+            self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, greedy, snap)
         elif explorer in BASELINES:
             self.explorer_name, choose = explorer, BASELINES[explorer][1](self.mfw.world)
         else:
@@ -444,7 +444,7 @@ def write_video(path, pictures, fps=10):
 
 
 def _explorer_from_args(a, meta):
-    kw = dict(stairs=a.stairs, greedy=a.greedy, seed=a.seed)
+    kw = dict(stairs=a.stairs, greedy=a.greedy, snap=a.snap, seed=a.seed)
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
@@ -466,6 +466,8 @@ def main(argv=None):
     rp.add_argument("--stairs", default="geometric", help="ground_truth, geometric, none or yolo:PATH.onnx")
     rp.add_argument("--video", default="maps.mp4", help="video file name in OUT (.mp4 or .gif); '' for none")
     rp.add_argument("--greedy", action="store_true", help="the policy's mean goal instead of a sample")
+    rp.add_argument("--snap", action="store_true",
+                    help="the policy's goal moves to the nearest frontier region (not the paper's LITE-2D)")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--L", type=int, default=240, help="local map size without a bundle")
     rp.add_argument("--M", type=int, default=480, help="global map size without a bundle")

@@ -61,3 +61,38 @@ def test_nearest_frontier_skips_regions_smaller_than_the_robot():
     assert x >= 108 and 30 <= y < 90                # (x, y) = (col, row): the open side
     x, y = np.asarray(nearest_frontier(world, min_region_m=0.0)(key, obs))[0]
     assert abs(x - 75.5) <= 1.5 and abs(y - 60.5) <= 1.5
+
+
+def test_frontier_snap_matches_numpy():
+    """The snapped goal is the frontier-region cell nearest the policy's goal (numpy: reference
+    edges and regions, then a plain nearest-cell search); with no frontier it is left alone."""
+    from types import SimpleNamespace
+    from envs import reference as ref
+    from lite_jax.explorers import frontier_snap, local_belief
+    L = 48
+    world = World(WorldConfig(L=L, M=240))
+    rng = np.random.default_rng(0)
+    B = 6
+    maps = np.zeros((B, 8, L, L), np.uint8)
+    for b in range(B - 1):
+        explored = np.zeros((L, L), np.uint8)
+        r0, c0 = rng.integers(4, 20, 2)
+        explored[r0:r0 + rng.integers(10, 28), c0:c0 + rng.integers(10, 28)] = 1
+        explored[rng.random((L, L)) < 0.05] = 0     # specks: frontier regions too small to count
+        maps[b, 1], maps[b, 0] = explored, (rng.random((L, L)) < 0.05) & (explored > 0)
+    maps[B - 1, 1] = 1                              # all known: no frontier anywhere
+    goals = rng.uniform(0, L, (B, 2)).astype(np.float32)
+    obs = SimpleNamespace(maps=jnp.asarray(maps), orientation=jnp.zeros(B, jnp.int32))
+    got = np.asarray(frontier_snap(lambda k, o: jnp.asarray(goals), world)(jax.random.PRNGKey(0), obs))
+    for b in range(B):
+        belief = np.asarray(local_belief(jnp.asarray(maps[b])))
+        f = ref.frontier_regions(ref.frontier_edges(belief), 8)
+        if not f.any():
+            np.testing.assert_array_equal(got[b], goals[b])
+            continue
+        cells = np.argwhere(f)                      # (row, col)
+        d = np.hypot(cells[:, 1] + 0.5 - goals[b, 0], cells[:, 0] + 0.5 - goals[b, 1])
+        r, c = int(got[b, 1]), int(got[b, 0])
+        assert f[r, c], (b, got[b])                 # on a frontier region
+        assert np.hypot(c + 0.5 - goals[b, 0], r + 0.5 - goals[b, 1]) <= d.min() + 1e-4
+    assert (got != goals).any(axis=1)[:-1].all()     # every map with a frontier moved its goal
