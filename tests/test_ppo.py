@@ -1,6 +1,7 @@
 """PPO, checkpoints and configs."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -51,6 +52,25 @@ def test_gae_matches_numpy_and_a_success_that_continues_bootstraps():
     uncut, _ = gae(r, v, np.zeros_like(cut), last, 0.99, 0.0)
     cut_all, _ = gae(r, v, np.ones_like(cut), last, 0.99, 0.0)
     np.testing.assert_allclose(np.asarray(uncut - cut_all)[:-1], 0.99 * v[1:], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("success", [False, True])
+def test_success_continues_changes_the_update_only_after_successes(success):
+    """ppo.success_continues bootstraps through episode ends that are successes, so the update
+    differs exactly when the task reports them."""
+    class Bandit(GoalBandit):
+        def step(self, key, state, action, params):
+            out = super().step(key, state, action, params)
+            return out[:4] + (dict(out[4], success=jnp.bool_(success)),)
+    env, opt = Bandit(), adamw(1e-3, max_grad_norm=1.0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=16)
+    leaves = []
+    for cont in (False, True):
+        cfg = PPOConfig(num_envs=8, num_steps=2, epochs=1, minibatches=1, success_continues=cont)
+        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+        leaves.append(jax.tree.leaves(jax.jit(make_update(env, opt, cfg))(ts, None)[0].policy))
+    same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(*leaves))
+    assert same != success
 
 
 def test_checkpoint_round_trips_exactly(tmp_path):
