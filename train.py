@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.procedural import generate_split
+from envs.pytree import replace
 from envs.world import EnvParams, World
 from lite_jax import checkpoint
 from lite_jax.config import load_config, to_dict
@@ -33,6 +34,16 @@ from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 def floor_bank(tc, world, split, start, count):
     return EnvParams.from_floors(generate_split(tc.preset, split, start, count, M=world.config.M))
+
+
+def log_std_lr_scale(tc):
+    """The optimiser's per-leaf lr multipliers: train.log_std_lr / train.lr for the goal's log_std
+    (Adam moves a leaf by about lr per step, so at lr 2.5e-4 the std can fall only ~e^-0.5 in 15 M
+    frames), 1 elsewhere. None when log_std_lr is 0 (all at lr)."""
+    if tc.log_std_lr <= 0:
+        return None
+    ratio = tc.log_std_lr / tc.lr
+    return lambda p: replace(jax.tree_util.tree_map(lambda _: 1.0, p), log_std=ratio)
 
 
 def init_distributed():
@@ -139,7 +150,7 @@ def main(argv=None):
     key = jax.random.PRNGKey(tc.seed)
     k_pol, k_ts, k_eval = jax.random.split(key, 3)
     policy = make_policy(tc.policy, k_pol, wc.L, **({"goal_std": tc.goal_std} if tc.goal_std > 0 else {}))
-    opt = adamw(tc.lr, max_grad_norm=tc.max_grad_norm)
+    opt = adamw(tc.lr, max_grad_norm=tc.max_grad_norm, lr_scale=log_std_lr_scale(tc))
 
     def bank_start(it):   # the bank is refreshed with never-seen floors every refresh_every iterations
         return (it // tc.refresh_every) * tc.floors

@@ -17,6 +17,7 @@ class TrainConfig:
     iterations: int = 60
     lr: float = 3e-4
     goal_std: float = 0.0          # initial pre-squash std of the goal; 0: the policy's (pi / sqrt 3)
+    log_std_lr: float = 0.0        # learning rate of the goal's log_std; 0: lr (Adam moves a leaf ~lr per step)
     max_grad_norm: float = 0.5
     seed: int = 0
     eval_floors: int = 16          # held-out 'val' floors for the final comparison

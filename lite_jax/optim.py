@@ -8,7 +8,8 @@ One update, t = state.step + 1, lr = lr_schedule(state.step) (the schedule sees 
   g <- clip_by_global_norm(g, max_grad_norm)                     (if max_grad_norm is set)
   m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2
   m_hat = m / (1 - b1^t),   v_hat = v / (1 - b2^t)
-  p <- p - lr * (m_hat / (sqrt(v_hat) + eps) + wd * p)           (decoupled weight decay)
+  p <- p - lr * s * (m_hat / (sqrt(v_hat) + eps) + wd * p)       (decoupled weight decay)
+with s a per-leaf lr multiplier (``lr_scale``, default 1).
 """
 import dataclasses
 from typing import Any, Callable
@@ -75,6 +76,7 @@ class AdamW:
     weight_decay: float = 0.0
     max_grad_norm: float | None = None
     decay_mask: Callable | None = None  # params -> tree of bools; None decays every leaf
+    lr_scale: Callable | None = None    # params -> tree of per-leaf lr multipliers; None: 1 for all
 
     def init(self, params):
         return OptState(jnp.zeros((), jnp.int32), tree_map(jnp.zeros_like, params),
@@ -91,18 +93,20 @@ class AdamW:
         c1, c2 = 1 - b1 ** t, 1 - b2 ** t
         mask = (self.decay_mask(params) if self.decay_mask is not None
                 else tree_map(lambda _: True, params))
+        scale = (self.lr_scale(params) if self.lr_scale is not None
+                 else tree_map(lambda _: 1.0, params))
 
-        def step(p, m, v, decay):
+        def step(p, m, v, decay, s):
             wd = self.weight_decay * decay
-            return (p - lr * ((m / c1) / (jnp.sqrt(v / c2) + self.eps) + wd * p)).astype(p.dtype)
+            return (p - lr * s * ((m / c1) / (jnp.sqrt(v / c2) + self.eps) + wd * p)).astype(p.dtype)
 
-        new_params = tree_map(step, params, mu, nu, mask)
+        new_params = tree_map(step, params, mu, nu, mask, scale)
         return new_params, OptState(state.step + 1, mu, nu)
 
 
 def adamw(lr_schedule, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, max_grad_norm=None,
-          decay_mask=None):
+          decay_mask=None, lr_scale=None):
     """AdamW (Adam when weight_decay = 0). `lr_schedule`: a function of the step, or a float."""
     if not callable(lr_schedule):
         lr_schedule = constant(lr_schedule)
-    return AdamW(lr_schedule, b1, b2, eps, weight_decay, max_grad_norm, decay_mask)
+    return AdamW(lr_schedule, b1, b2, eps, weight_decay, max_grad_norm, decay_mask, lr_scale)

@@ -128,6 +128,16 @@ def test_decay_mask_skips_biases():
     np.testing.assert_allclose(p["b"], 1.0)
 
 
+def test_lr_scale_multiplies_one_leafs_step():
+    # Adam's first step is lr * sign(g) per element (m_hat / sqrt(v_hat) = g / |g|), times the leaf's scale
+    params = {"w": jnp.ones((2, 2)), "log_std": jnp.zeros(2)}
+    grads = {"w": jnp.full((2, 2), 0.3), "log_std": jnp.array([2.0, -0.01])}
+    opt = optim.adamw(0.1, lr_scale=lambda p: {"w": 1.0, "log_std": 10.0})
+    p, _ = opt.update(grads, opt.init(params), params)
+    np.testing.assert_allclose(p["w"], 1 - 0.1, rtol=1e-5)
+    np.testing.assert_allclose(p["log_std"], [-1.0, 1.0], rtol=1e-4)
+
+
 def test_clip_by_global_norm():
     tree = {"a": jnp.array([3.0, 0.0]), "b": jnp.array([[4.0]])}   # global norm 5
     clipped = optim.clip_by_global_norm(tree, 1.0)

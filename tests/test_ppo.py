@@ -150,3 +150,15 @@ def test_every_shipped_config_loads_and_variants_inherit(tmp_path):
     (tmp_path / "bad.yaml").write_text("base: 3\n")
     with pytest.raises(ValueError, match="base: expected the path"):
         load_config(str(tmp_path / "bad.yaml"))
+
+
+def test_log_std_lr_scales_only_the_goal_std():
+    import train
+    from lite_jax.config import TrainConfig
+    policy = make_policy("lite2d", jax.random.PRNGKey(0), 32)
+    assert train.log_std_lr_scale(TrainConfig(lr=1e-4)) is None
+    scale = train.log_std_lr_scale(TrainConfig(lr=1e-4, log_std_lr=1e-3))(policy)
+    leaves = jax.tree_util.tree_leaves(scale)
+    assert len(leaves) == len(jax.tree_util.tree_leaves(policy))
+    assert scale.log_std == pytest.approx(10.0) and sorted(set(leaves)) == [1.0, pytest.approx(10.0)]
+    assert leaves.count(1.0) == len(leaves) - 1
