@@ -344,6 +344,11 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     return results
 
 
+def goal_label(std_scale):
+    """How a learned policy's goals were drawn, for its row label ('' when as in training)."""
+    return "" if std_scale == 1 else " (mean goal)" if std_scale == 0 else f" (goal std x{std_scale:g})"
+
+
 def slug(text):
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
@@ -375,8 +380,10 @@ def main(argv=None):
     ap.add_argument("--table2", action="store_true",
                     help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
-    ap.add_argument("--greedy", action="store_true",
-                    help="learned policies give their mean goal instead of sampling (as in training)")
+    ap.add_argument("--goal-std-scale", type=float, default=1.0, metavar="S",
+                    help="learned policies sample their goals with S x their std (1: as in training)")
+    ap.add_argument("--greedy", action="store_const", dest="goal_std_scale", const=0.0,
+                    help="learned policies give their mean goal (--goal-std-scale 0)")
     ap.add_argument("--snap", action="store_true",
                     help="learned policies' goals move to the nearest frontier region of the local map "
                     "(a post-process, not the paper's LITE-2D)")
@@ -394,6 +401,8 @@ def main(argv=None):
     mf.add_argument("--camera-pitch", type=float, default=CAMERA_PITCH_DEG,
                     help="depth camera down-tilt in degrees (default %(default)s)")
     a = ap.parse_args(argv)
+    if not 0 <= a.goal_std_scale < float("inf"):
+        fail(f"--goal-std-scale {a.goal_std_scale}: expected a finite number >= 0")
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
     if bad:
@@ -420,8 +429,8 @@ def main(argv=None):
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
     methods = [BASELINES[m] for m in names] + [
-        (c.label + (" (mean goal)" if a.greedy else "") + (" + frontier snap" if a.snap else ""),
-         lambda world, c=c: learned_goals(c.policy, world, a.greedy, a.snap)) for c in checkpoints]
+        (c.label + goal_label(a.goal_std_scale) + (" + frontier snap" if a.snap else ""),
+         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap)) for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
     if a.multi_floor:

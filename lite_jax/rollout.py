@@ -55,22 +55,22 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
     return curves, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, snaps)
 
 
-def policy_goals(policy, L, greedy=False):
-    """A learned policy as an explorer: goals sampled from it, as in training, or its mean goal
-    (``greedy``)."""
+def policy_goals(policy, L, std_scale=1.0):
+    """A learned policy as an explorer: goals sampled from it with its std times ``std_scale``
+    (1: as in training; 0: its mean goal)."""
     from lite_jax.policies import goal_from_sample
 
     def choose(key, obs):
         mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        noise = 0.0 if greedy else jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        noise = 0.0 if std_scale == 0 else std_scale * jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         return goal_from_sample(mean + noise, L)
     return choose
 
 
-def learned_goals(policy, world, greedy=False, snap=False):
+def learned_goals(policy, world, std_scale=1.0, snap=False):
     """``policy_goals``, optionally through ``explorers.frontier_snap`` (eval.py's and the runtime's
     learned explorer)."""
-    choose = policy_goals(policy, world.config.L, greedy)
+    choose = policy_goals(policy, world.config.L, std_scale)
     if snap:
         from lite_jax.explorers import frontier_snap
         choose = frontier_snap(choose, world)

@@ -90,15 +90,17 @@ class Explorer:
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
-                 origin=None, greedy=False, snap=False, seed=0,
+                 origin=None, goal_std_scale=1.0, snap=False, seed=0,
                  topology_config=None, max_frames=2 ** 30, jump_m=1.0, depth_scale=1.0):
+        if not 0 <= goal_std_scale < float("inf"):
+            raise ValueError(f"Explorer: goal_std_scale {goal_std_scale}: expected a finite number >= 0")
         # the robot's depth is mapped by map_depth; the world's own sensing is never called
         self.mfw = MultiFloorWorld(world_config, topology_config, "2d", camera_height=camera_height,
                                    camera_pitch_deg=camera_pitch_deg, known_coverage=False)
         c = self.mfw.config
         if policy is not None:
             from lite_jax.rollout import learned_goals
-            self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, greedy, snap)
+            self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, goal_std_scale, snap)
         elif explorer in BASELINES:
             self.explorer_name, choose = explorer, BASELINES[explorer][1](self.mfw.world)
         else:
@@ -444,7 +446,7 @@ def write_video(path, pictures, fps=10):
 
 
 def _explorer_from_args(a, meta):
-    kw = dict(stairs=a.stairs, greedy=a.greedy, snap=a.snap, seed=a.seed)
+    kw = dict(stairs=a.stairs, goal_std_scale=a.goal_std_scale, snap=a.snap, seed=a.seed)
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
@@ -465,7 +467,10 @@ def main(argv=None):
     rp.add_argument("--explorer", help=f"a baseline instead of the bundle's policy: {', '.join(BASELINES)}")
     rp.add_argument("--stairs", default="geometric", help="ground_truth, geometric, none or yolo:PATH.onnx")
     rp.add_argument("--video", default="maps.mp4", help="video file name in OUT (.mp4 or .gif); '' for none")
-    rp.add_argument("--greedy", action="store_true", help="the policy's mean goal instead of a sample")
+    rp.add_argument("--goal-std-scale", type=float, default=1.0, metavar="S",
+                    help="the policy samples its goal with S x its std (1: as in training)")
+    rp.add_argument("--greedy", action="store_const", dest="goal_std_scale", const=0.0,
+                    help="the policy's mean goal (--goal-std-scale 0)")
     rp.add_argument("--snap", action="store_true",
                     help="the policy's goal moves to the nearest frontier region (not the paper's LITE-2D)")
     rp.add_argument("--seed", type=int, default=0)

@@ -221,3 +221,23 @@ def test_cli_errors_are_clear(tmp_path):
         ev.main(["--set", "bogus=1", "--floors", "1"])
     with pytest.raises(SystemExit, match="--table2 needs LITE-2D checkpoints"):
         ev.main(["--table2", "--methods", "random"])
+    with pytest.raises(SystemExit, match="--goal-std-scale -0.5: expected a finite number >= 0"):
+        ev.main(["--goal-std-scale", "-0.5", "--methods", "random"])
+
+
+def test_goal_std_scale_scales_the_pre_squash_noise():
+    """S x the policy's std around its mean, before the sigmoid: 0 is the mean goal, 1 a training sample."""
+    from lite_jax.policies import make_policy
+    from lite_jax.rollout import policy_goals
+    L, key = 32, jax.random.PRNGKey(3)
+    policy = make_policy("lite2d", jax.random.PRNGKey(0), L)
+    obs = SimpleNamespace(maps=jax.random.uniform(jax.random.PRNGKey(1), (3, 8, L, L)),
+                          orientation=jnp.array([0, 5, 11]))
+    mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
+    logit = lambda g: np.log(np.asarray(g) / (L - np.asarray(g)))   # sigmoid(u) * L -> u
+    u = {s: logit(policy_goals(policy, L, s)(key, obs)) for s in (0.0, 0.5, 1.0)}
+    np.testing.assert_allclose(u[0.0], mean, atol=1e-4)
+    np.testing.assert_allclose(u[0.5] - mean, 0.5 * (u[1.0] - mean), atol=1e-3)
+    assert np.abs(u[1.0] - mean).max() > 0.1                             # the noise is there
+    assert ev.goal_label(0.0) == " (mean goal)" and ev.goal_label(0.5) == " (goal std x0.5)"
+    assert ev.goal_label(1.0) == ""

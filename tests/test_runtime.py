@@ -132,6 +132,8 @@ def test_unknown_names_are_clear_errors():
         Explorer(WORLD, "nearest")
     with pytest.raises(ValueError, match="geometric"):
         Explorer(WORLD, stairs="magic")
+    with pytest.raises(ValueError, match="goal_std_scale -1: expected a finite number >= 0"):
+        Explorer(WORLD, goal_std_scale=-1)
 
 
 # --- recordings and the CLI ---------------------------------------------------------------------
@@ -195,7 +197,7 @@ def test_from_bundle_with_the_geometric_stair_detector(recording):
     """The shipped bundle's world (M=480) and the detector that needs no model, on real frames."""
     rec = recording
     ex = Explorer.from_bundle(os.path.join(ROOT, "lite_jax", "bundles", "lite2d"), stairs="geometric",
-                              greedy=True)
+                              goal_std_scale=0.0)
     assert ex.mfw.config.M == 480 and ex.explorer_name == "policy"
     ds = [ex.step(rec["depth"][i], rec["intrinsics"], rec["pose"][i]) for i in range(30)]
     assert not any(d.events for d in ds)
