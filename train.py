@@ -40,7 +40,7 @@ def log_std_lr_scale(tc):
     """The optimiser's per-leaf lr multipliers: train.log_std_lr / train.lr for the goal's log_std
     (Adam moves a leaf by about lr per step, so at lr 2.5e-4 the std can fall only ~e^-0.5 in 15 M
     frames), 1 elsewhere. None when log_std_lr is 0 (all at lr)."""
-    if tc.log_std_lr <= 0:
+    if tc.log_std_lr == 0:
         return None
     ratio = tc.log_std_lr / tc.lr
     return lambda p: replace(jax.tree_util.tree_map(lambda _: 1.0, p), log_std=ratio)

@@ -24,6 +24,11 @@ class TrainConfig:
     checkpoint_every: int = 20
     devices: int = 1               # devices the env axis is sharded over (0: all, of every host)
 
+    def __post_init__(self):
+        for ok, msg, key in ((self.lr > 0, "must be > 0", "lr"), (self.log_std_lr >= 0, "must be >= 0", "log_std_lr")):
+            if not ok:
+                raise ValueError(f"TrainConfig.{key}: {msg} (got {getattr(self, key)!r})")
+
 
 SECTIONS = {"world": WorldConfig, "ppo": PPOConfig, "train": TrainConfig}
 

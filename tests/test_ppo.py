@@ -94,6 +94,8 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(None, ["ppo.num_envs=many"])
     with pytest.raises(ValueError, match="M must be a multiple of L"):
         load_config(None, ["world.L=100"])
+    with pytest.raises(ValueError, match=r"TrainConfig.log_std_lr: must be >= 0 \(got -0.1\)"):
+        load_config(None, ["train.log_std_lr=-0.1"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  policy: x\n")
     with pytest.raises(ValueError, match="unknown section 'trian'"):
