@@ -11,7 +11,9 @@ sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch 
 squashed goal, so no change-of-variables term is needed. log_std is a learnable,
 state-independent vector (PPO convention), initialised at log(pi / sqrt 3): the std of the
 logistic distribution, whose sigmoid is uniform, so an untrained policy spreads its goals over
-the local map about as the random-goal explorer does.
+the local map about as the random-goal explorer does. LITE-2D with state_std=True adds a
+state-dependent part (a zero-initialised linear map of the pooled tokens, bounded to +-2), so
+the policy can be sharp where it knows the goal and wide where it does not.
 """
 import math
 
@@ -25,6 +27,7 @@ from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock,
 
 N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
 GOAL_STD_INIT = math.pi / math.sqrt(3.0)   # the logistic distribution's std: sigmoid(u) uniform
+STD_RANGE = 2.0       # state_std: the state-dependent part of log_std lies in (-2, 2)
 
 
 # --- the Normal over pre-squash goals ---------------------------------------------------------
@@ -65,6 +68,8 @@ class Lite2D:
     attention=False (LITE-2D w.o. Attention): the C x P x P features are flattened into a fully
     connected layer, whose output feeds both branches (the goal branch then regresses the mean).
     orientation=False (w.o. Orientation): no orientation embedding.
+    state_std=True: log_std = the learned vector + STD_RANGE * tanh(std_head(h) / STD_RANGE), h
+    as the value branch's input; std_head starts at zero, so training starts from the constant.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
@@ -76,14 +81,18 @@ class Lite2D:
     actor: tuple           # goal branch: a logit per token (w.o. Attention: the mean [2])
     critic: tuple          # value branch -> V(s)
     log_std: jax.Array     # [2]
+    std_head: Linear | None  # state_std: d_in -> 2, added to log_std
     attention: bool = static_field(default=True)
     orientation: bool = static_field(default=True)
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
-             d_orient=8, hidden=256, attention=True, orientation=True, goal_std=GOAL_STD_INIT):
-        keys = iter(jax.random.split(key, len(channels) + depth + 5))
+             d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
+             goal_std=GOAL_STD_INIT):
+        if state_std and not attention:
+            raise ValueError("Lite2D: state_std needs attention=True (the pooled tokens)")
+        keys = iter(jax.random.split(key, len(channels) + depth + 6))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
                     for a, b in zip(c_in, channels))
@@ -106,8 +115,9 @@ class Lite2D:
                  Linear.init(jax.random.fold_in(ka, 1), hidden, 1 if attention else 2, orthogonal(0.01)))
         critic = (Linear.init(kc, d_in, hidden, orthogonal(math.sqrt(2))),
                   Linear.init(jax.random.fold_in(kc, 1), hidden, 1, orthogonal(1.0)))
+        std_head = Linear.init(next(keys), d_in, 2, orthogonal(0.0)) if state_std else None
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
-                      jnp.full((2,), math.log(goal_std), jnp.float32), attention, orientation)
+                      jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention, orientation)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -142,7 +152,10 @@ class Lite2D:
         xy = jnp.stack([p.sum(0) @ centre, p.sum(1) @ centre])                 # (x, y) = (col, row)
         mean = jnp.log(xy) - jnp.log1p(-xy)            # sigmoid(mean) * L is the soft-argmax
         h = jnp.concatenate([t.mean(0)] + o)
-        return mean, self.log_std, _mlp(self.critic, h)[0]
+        log_std = self.log_std
+        if self.std_head is not None:
+            log_std = log_std + STD_RANGE * jnp.tanh(self.std_head(h) / STD_RANGE)
+        return mean, log_std, _mlp(self.critic, h)[0]
 
 
 # --- ANS Global policy (Chaplot et al. 2020), the paper's learned baseline ------------------------
@@ -197,6 +210,7 @@ POLICIES = {
     "lite2d": lambda key, L, **kw: Lite2D.init(key, L, **kw),
     "lite2d_no_attention": lambda key, L, **kw: Lite2D.init(key, L, attention=False, **kw),
     "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
+    "lite2d_state_std": lambda key, L, **kw: Lite2D.init(key, L, state_std=True, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
 }
 

@@ -108,6 +108,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
+                      goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
             return (env_state, obs2, key), tr
@@ -159,13 +160,14 @@ def make_update(world, optimiser, cfg, mesh=None):
         done = traj["done"]
         n_done = psum(done.sum())
         metrics = {k: pmean(v.mean()) for k, v in aux.items()}
-        metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist") if k in traj})
+        # goal_std: the pre-squash std the rollout's goals were sampled with
+        metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist", "goal_std")
+                        if k in traj})
         metrics.update(
             episodes=n_done,
             # coverage of episodes that ended in this rollout (NaN if none did)
             episode_coverage=jnp.where(n_done > 0, psum((traj["coverage"] * done).sum())
                                        / jnp.maximum(n_done, 1), jnp.nan),
-            goal_std=jnp.exp(policy.log_std).mean(),   # pre-squash std of the goal
         )
         return TrainState(policy, opt_state, env_state, obs, key, frames), metrics
 

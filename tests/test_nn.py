@@ -1,4 +1,5 @@
 """Layers, optimiser and policies of lite_jax: gradients, Adam by hand, invariances, shapes, learning."""
+import dataclasses
 import functools
 import math
 
@@ -220,6 +221,23 @@ def test_vmap_equals_per_example():
         single = single_call(model, maps[i], o[i])
         for a, b in zip(batched, single):
             np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-6)
+
+
+def test_state_std_starts_constant_then_depends_on_the_state():
+    """lite2d_state_std: log_std is the learned vector at init (std_head is zero), varies with the
+    observation once std_head has weights, and stays within STD_RANGE of the vector."""
+    model = policy("lite2d_state_std", 48)
+    rng = np.random.default_rng(10)
+    maps, o = random_maps(rng, 48, batch=4), jnp.asarray([0, 9, 30, 71], jnp.int32)
+    _, log_std, _ = apply(model, maps, o)
+    np.testing.assert_allclose(log_std, np.broadcast_to(model.log_std, (4, 2)), atol=1e-6)
+    w = 0.05 * jnp.asarray(rng.standard_normal(model.std_head.weight.shape), jnp.float32)
+    moved = dataclasses.replace(model, std_head=dataclasses.replace(model.std_head, weight=w))
+    _, log_std, _ = apply(moved, maps, o)
+    dev = np.asarray(log_std - model.log_std)
+    assert np.ptp(dev[:, 0]) > 0.1 and np.all(np.abs(dev) <= pol.STD_RANGE + 1e-6)
+    with pytest.raises(ValueError, match="state_std needs attention"):
+        pol.Lite2D.init(jax.random.key(0), 48, attention=False, state_std=True)
 
 
 def test_make_policy_unknown_name():
