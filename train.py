@@ -39,11 +39,18 @@ def floor_bank(tc, world, split, start, count):
 def log_std_lr_scale(tc):
     """The optimiser's per-leaf lr multipliers: train.log_std_lr / train.lr for the goal's log_std
     (Adam moves a leaf by about lr per step, so at lr 2.5e-4 the std can fall only ~e^-0.5 in 15 M
-    frames), 1 elsewhere. None when log_std_lr is 0 (all at lr)."""
-    if tc.log_std_lr == 0:
+    frames), 0 when it is annealed (train.goal_std_final), 1 elsewhere. None: all at lr."""
+    if tc.log_std_lr == 0 and tc.goal_std_final == 0:
         return None
-    ratio = tc.log_std_lr / tc.lr
+    ratio = 0.0 if tc.goal_std_final > 0 else tc.log_std_lr / tc.lr
     return lambda p: replace(jax.tree_util.tree_map(lambda _: 1.0, p), log_std=ratio)
+
+
+def annealed_goal_std(tc, it, std0):
+    """train.goal_std_final > 0: the goal std of iteration it (1-based), geometric from std0 at the
+    first iteration to goal_std_final at the last (wide goals explore early, sharp ones finish)."""
+    frac = (it - 1) / max(tc.iterations - 1, 1)
+    return std0 * (tc.goal_std_final / std0) ** frac
 
 
 def init_distributed():
@@ -178,9 +185,15 @@ def main(argv=None):
 
     log = MetricsLog(run_dir, done_its) if writer else None
     t_start = time.perf_counter()
+    std0 = float(jnp.exp(policy.log_std[0]))
     for it in range(done_its + 1, tc.iterations + 1):
         if bank_start(it) != bank_start(it - 1):
             params = floor_bank(tc, world, "train", bank_start(it), tc.floors)
+        if tc.goal_std_final > 0:
+            log_std = ts.policy.log_std
+            log_std = jax.device_put(jnp.full_like(log_std, np.log(annealed_goal_std(tc, it, std0))),
+                                     log_std.sharding)
+            ts = replace(ts, policy=replace(ts.policy, log_std=log_std))
         t0 = time.perf_counter()
         ts, m = update(ts, params)
         m = {k: float(v) for k, v in jax.device_get(m).items()}

@@ -18,6 +18,7 @@ class TrainConfig:
     lr: float = 3e-4
     goal_std: float = 0.0          # initial pre-squash std of the goal; 0: the policy's (pi / sqrt 3)
     log_std_lr: float = 0.0        # learning rate of the goal's log_std; 0: lr (Adam moves a leaf ~lr per step)
+    goal_std_final: float = 0.0    # > 0: the goal std is not learned but annealed, geometrically, to this
     max_grad_norm: float = 0.5
     seed: int = 0
     eval_floors: int = 16          # held-out 'val' floors for the final comparison
@@ -25,7 +26,11 @@ class TrainConfig:
     devices: int = 1               # devices the env axis is sharded over (0: all, of every host)
 
     def __post_init__(self):
-        for ok, msg, key in ((self.lr > 0, "must be > 0", "lr"), (self.log_std_lr >= 0, "must be >= 0", "log_std_lr")):
+        for ok, msg, key in ((self.lr > 0, "must be > 0", "lr"), (self.log_std_lr >= 0, "must be >= 0", "log_std_lr"),
+                             (self.goal_std_final >= 0, "must be >= 0", "goal_std_final"),
+                             (self.goal_std_final == 0 or self.log_std_lr == 0,
+                              "an annealed goal std (goal_std_final > 0) is not learned: leave log_std_lr at 0",
+                              "log_std_lr")):
             if not ok:
                 raise ValueError(f"TrainConfig.{key}: {msg} (got {getattr(self, key)!r})")
 

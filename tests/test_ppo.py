@@ -1,4 +1,5 @@
 """PPO, checkpoints and configs."""
+import math
 
 import jax
 import jax.numpy as jnp
@@ -119,6 +120,27 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
         assert np.array_equal(np.asarray(x), np.asarray(y))
     lines = open(part + "/metrics.jsonl").read().splitlines()
     assert [int(__import__("json").loads(l)["iteration"]) for l in lines] == [1, 2, 3]
+
+
+def test_annealed_goal_std_is_followed_not_learned(tmp_path):
+    """train.goal_std_final: every rollout samples at the scheduled std (geometric, first to last
+    iteration) and the saved policy's log_std is the last one's, untouched by Adam."""
+    import json
+    import train
+    from lite_jax.config import TrainConfig
+    run = str(tmp_path / "ann")
+    train.main(["--run-dir", run] + TINY + ["train.iterations=3", "train.goal_std_final=0.5"])
+    std = [json.loads(line)["goal_std"] for line in open(run + "/metrics.jsonl")]
+    std0 = math.pi / math.sqrt(3)
+    np.testing.assert_allclose(std, [std0, std0 * (0.5 / std0) ** 0.5, 0.5], rtol=1e-5)
+    policy, _ = checkpoint.load(run + "/policy.npz", make_policy("lite2d", jax.random.PRNGKey(0), 48))
+    np.testing.assert_allclose(np.exp(policy.log_std), 0.5, rtol=1e-6)
+    tc = TrainConfig(lr=1e-4, goal_std_final=0.5)
+    assert train.log_std_lr_scale(tc)(policy).log_std == 0.0
+    with pytest.raises(ValueError, match="TrainConfig.log_std_lr: an annealed goal std"):
+        TrainConfig(goal_std_final=0.5, log_std_lr=1e-3)
+    with pytest.raises(ValueError, match=r"TrainConfig.goal_std_final: must be >= 0"):
+        TrainConfig(goal_std_final=-1.0)
 
 
 def checkpoint_like(run_dir):
