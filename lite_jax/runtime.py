@@ -114,22 +114,20 @@ class Explorer:
         def first(pose, origin):
             return mfw.initial_state(cell_pose(pose, origin, res), max_frames)
 
-        def frame(state, depth, labels, pose, intrinsics, origin, advance, max_dist):
+        def frame(state, depth, labels, pose, intrinsics, origin, advance, key, decide, max_dist):
             ws = state.world
             rc = cell_pose(pose, origin, res)
             moved = jnp.linalg.norm(rc[:2] - ws.pose[:2]) * res
             ws = replace(ws, pose=rc, frame=ws.frame + advance, path_length=ws.path_length + moved)
             m, stair, stair_z = mfw.map_depth(depth, labels, pose, rc, origin, intrinsics, max_dist)
-            return mfw.perceive(replace(state, world=ws, pose=pose), m, stair, stair_z=stair_z)
-
-        def act(state, key):
-            return mfw.decide(state, choose(key, jax.tree.map(lambda x: x[None], mfw.observe(state)))[0])
+            state = mfw.perceive(replace(state, world=ws, pose=pose), m, stair, stair_z=stair_z)
+            act = lambda s: mfw.decide(s, choose(key, jax.tree.map(lambda x: x[None], mfw.observe(s)))[0])
+            state = jax.lax.cond(decide, act, lambda s: s, state)
+            f = jnp.maximum(state.topo.floor, 0)
+            return state, state.topo.stair_map[f]
 
         self._first = jax.jit(first)
-        # two calls, the decision only on decision frames: inside one jit a lax.cond around it cost
-        # a decision frame ~9 ms more on one CPU core (31 against 22 ms, RESULTS.md)
         self._frame = jax.jit(frame, static_argnames="max_dist")
-        self._act = jax.jit(act)
         self._points = jax.jit(lambda d, p, k: depth_to_points(
             d, p, intrinsics=k, camera_height=camera_height, camera_pitch_deg=camera_pitch_deg,
             range_m=c.range_m)[0])
@@ -208,13 +206,11 @@ class Explorer:
         max_dist = free_ray_length(depth.shape, intrinsics, self.mfw.config.range_m,
                                    self.mfw.camera_pitch_deg)
         goal0 = None if self.last is None else self.last.goal_cell
-        self.state = self._frame(self.state, jnp.asarray(depth), jnp.asarray(labels), jnp.asarray(pose),
-                                 jnp.asarray(intrinsics, jnp.float32), jnp.asarray(self.origin),
-                                 jnp.int32(advance), max_dist=max_dist)
-        if decide:
-            self.state = self._act(self.state, key)
+        self.state, stair = self._frame(self.state, jnp.asarray(depth), jnp.asarray(labels),
+                                        jnp.asarray(pose), jnp.asarray(intrinsics, jnp.float32),
+                                        jnp.asarray(self.origin), jnp.int32(advance), key,
+                                        jnp.bool_(decide), max_dist=max_dist)
         self.decisions += int(decide)
-        stair = self.state.topo.stair_map[max(int(self.state.topo.floor), 0)]
         goal = np.asarray(self.state.world.goal, np.float32)
         self.last = self._decision(events, goal0 is None or not np.array_equal(goal0, goal), stair)
         return self.last
