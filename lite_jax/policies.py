@@ -92,7 +92,7 @@ class Lite2D:
              goal_std=GOAL_STD_INIT):
         if state_std and not attention:
             raise ValueError("Lite2D: state_std needs attention=True (the pooled tokens)")
-        keys = iter(jax.random.split(key, len(channels) + depth + 6))
+        keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
                     for a, b in zip(c_in, channels))
@@ -115,7 +115,8 @@ class Lite2D:
                  Linear.init(jax.random.fold_in(ka, 1), hidden, 1 if attention else 2, orthogonal(0.01)))
         critic = (Linear.init(kc, d_in, hidden, orthogonal(math.sqrt(2))),
                   Linear.init(jax.random.fold_in(kc, 1), hidden, 1, orthogonal(1.0)))
-        std_head = Linear.init(next(keys), d_in, 2, orthogonal(0.0)) if state_std else None
+        # a key of its own, so the other layers' initial weights are those of state_std=False
+        std_head = Linear.init(jax.random.fold_in(key, 1), d_in, 2, orthogonal(0.0)) if state_std else None
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
                       jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention, orientation)
 

@@ -236,6 +236,9 @@ def test_state_std_starts_constant_then_depends_on_the_state():
     _, log_std, _ = apply(moved, maps, o)
     dev = np.asarray(log_std - model.log_std)
     assert np.ptp(dev[:, 0]) > 0.1 and np.all(np.abs(dev) <= pol.STD_RANGE + 1e-6)
+    plain = policy("lite2d", 48)   # the same key: every other weight as without state_std
+    for a, b in zip(jax.tree.leaves(dataclasses.replace(model, std_head=None)), jax.tree.leaves(plain)):
+        np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="state_std needs attention"):
         pol.Lite2D.init(jax.random.key(0), 48, attention=False, state_std=True)
 
