@@ -48,7 +48,8 @@ def log_std_lr_scale(tc):
 
 def annealed_goal_std(tc, it, std0):
     """train.goal_std_final > 0: the goal std of iteration it (1-based), geometric from std0 at the
-    first iteration to goal_std_final at the last (wide goals explore early, sharp ones finish)."""
+    first iteration to goal_std_final at the last (wide goals explore early, sharp ones finish).
+    The schedule spans train.iterations: a resume that extends them stretches what is left."""
     frac = (it - 1) / max(tc.iterations - 1, 1)
     return std0 * (tc.goal_std_final / std0) ** frac
 
