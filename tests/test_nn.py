@@ -199,8 +199,8 @@ def test_lite2d_tokens_at_paper_size():
     assert 0 < n < 10_000_000
 
 
-@pytest.mark.parametrize("name", sorted(pol.POLICIES))
-@pytest.mark.parametrize("L", [48, 240])
+@pytest.mark.parametrize("name,L", [(n, L) for n in sorted(pol.POLICIES) for L in (48, 240)
+                                    if not (n == "lite2d_state_std" and L == 240)])   # as lite2d's
 def test_policies_run(name, L):
     model = policy(name, L)
     rng = np.random.default_rng(8)

@@ -129,10 +129,10 @@ def test_annealed_goal_std_is_followed_not_learned(tmp_path):
     import train
     from lite_jax.config import TrainConfig
     run = str(tmp_path / "ann")
-    train.main(["--run-dir", run] + TINY + ["train.iterations=3", "train.goal_std_final=0.5"])
+    train.main(["--run-dir", run] + TINY + ["train.iterations=2", "train.goal_std_final=0.5"])
     std = [json.loads(line)["goal_std"] for line in open(run + "/metrics.jsonl")]
-    std0 = math.pi / math.sqrt(3)
-    np.testing.assert_allclose(std, [std0, std0 * (0.5 / std0) ** 0.5, 0.5], rtol=1e-5)
+    np.testing.assert_allclose(std, [math.pi / math.sqrt(3), 0.5], rtol=1e-5)
+    assert train.annealed_goal_std(TrainConfig(iterations=5, goal_std_final=0.5), 3, 2.0) == pytest.approx(1.0)
     policy, _ = checkpoint.load(run + "/policy.npz", make_policy("lite2d", jax.random.PRNGKey(0), 48))
     np.testing.assert_allclose(np.exp(policy.log_std), 0.5, rtol=1e-6)
     tc = TrainConfig(lr=1e-4, goal_std_final=0.5)
