@@ -7,7 +7,8 @@
   OUT_DIR/policy.onnx          optional (lite_jax.export)
 
   policy, spec = load_bundle("OUT_DIR")
-  mean, log_std, value = policy(maps, orientation)       # one observation, as in training
+  head, log_std, value = policy(maps, orientation)       # one observation, as in training
+  goal = goal_distribution(policy).goal(goal_distribution(policy).sample(key, head, log_std), L)
 
 Loading needs the architectures (lite_jax.policies), not the training code nor its config.
 safetensors is written and read here by hand (8-byte little-endian header length, a JSON header
@@ -27,7 +28,7 @@ import numpy as np
 from envs.world import ORIENTATION_BINS
 from lite_jax.checkpoint import atomic_write
 from lite_jax.nn import param_count
-from lite_jax.policies import N_CHANNELS, POLICIES, make_policy
+from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
 
 FORMAT = "lite-jax-bundle"
 FORMAT_VERSION = 1          # bump on any change a version-1 reader would misread
@@ -47,6 +48,12 @@ ACTION = {
     "global_goal": "(row, col) = floor(agent (row, col)) - L // 2 + (y, x)",
     "outputs": {"mean": "float32 [2]", "log_std": "float32 [2]", "value": "float32 []"},
 }
+ACTION_MIXTURE = dict(    # lite2d_mixture (policies.PatchMixture)
+    ACTION, convention="goal (x, y) = (col, row) in the local L x L map = u * L, u ~ sum_i "
+                       "softmax(logits)_i N(c_i, diag exp(log_std)^2), c_i = ((i mod P) + 0.5, "
+                       "(i div P) + 0.5) / P for the P^2 logits",
+    sample="as in training (how RESULTS.md evaluates); the mean goal is c_argmax(logits) * L",
+    outputs={"logits": "float32 [P^2]", "log_std": "float32 [2]", "value": "float32 []"})
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "BF16": jnp.bfloat16,
            "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8,
@@ -212,7 +219,7 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
                            "yaw from +col towards +row",
             "orientation_bins": ORIENTATION_BINS,
         },
-        "action": ACTION,
+        "action": ACTION_MIXTURE if goal_distribution(policy) is PatchMixture else ACTION,
         "world": world,
         "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames"),
                      "preset": meta.get("config", {}).get("train", {}).get("preset")},
@@ -228,8 +235,8 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
         atomic_write(onnx_path, lambda f: f.write(onnx))
         spec["onnx"] = {"file": ONNX, "sha256": _sha256(onnx_path), "batch": "B, dynamic",
                         "inputs": {"maps": f"uint8 [B, {N_CHANNELS}, L, L]", "orientation": "int32 [B]"},
-                        "outputs": {"mean": "float32 [B, 2]", "log_std": "float32 [B, 2]",
-                                    "value": "float32 [B]"}}
+                        "outputs": {k: v.replace("[", "[B, ").replace(", ]", "]")
+                                    for k, v in spec["action"]["outputs"].items()}}
     elif os.path.exists(onnx_path):
         os.remove(onnx_path)          # a stale graph of an earlier export
     text = json.dumps(spec, indent=2).encode()

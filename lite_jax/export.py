@@ -5,7 +5,7 @@
 The ONNX graph (opset 18) is converted from the policy's jaxpr primitive by primitive (jax2onnx
 pulls in flax), so any policy of lite_jax.policies.POLICIES converts; a primitive without a rule
 is an error naming it. Inputs: maps uint8 [B, 8, L, L], orientation int32 [B]; outputs: mean
-[B, 2], log_std [B, 2], value [B]; B is dynamic; the weights are initializers named by their tree
+[B, 2] (lite2d_mixture: logits [B, P^2]), log_std [B, 2], value [B]; B is dynamic; the weights are initializers named by their tree
 paths, as in weights.safetensors. onnx and onnxruntime are optional (pip install -e ".[export]");
 with onnxruntime the graph is checked against JAX before it is written.
 """
@@ -22,11 +22,17 @@ from jax.extend.core import ClosedJaxpr, Jaxpr, Literal
 from envs.world import ORIENTATION_BINS
 from lite_jax import checkpoint
 from lite_jax.bundle import BUNDLE_JSON, ONNX, WEIGHTS, save_bundle
-from lite_jax.policies import N_CHANNELS, make_policy
+from lite_jax.policies import N_CHANNELS, PatchMixture, goal_distribution, make_policy
 
 OPSET = 18
 TOLERANCE = 1e-4     # max abs difference ONNX vs JAX on random observations
-INPUTS, OUTPUTS = ("maps", "orientation"), ("mean", "log_std", "value")
+INPUTS = ("maps", "orientation")
+
+
+def outputs(policy):
+    """The graph's output names: the goal distribution's head, log_std, value."""
+    return ("logits" if goal_distribution(policy) is PatchMixture else "mean", "log_std", "value")
+
 CALLS = {"jit", "pjit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call",
          "checkpoint", "remat"}     # primitives that call an inner jaxpr: inlined
 
@@ -354,7 +360,7 @@ def to_onnx(policy, L, name="policy"):
     weights = [g.const(np.asarray(v), jax.tree_util.keystr(path))
                for path, v in jax.tree_util.tree_flatten_with_path(policy)[0]]
     outs = g.run(closed.jaxpr, closed.consts, weights + list(INPUTS))
-    for value, out in zip(outs, OUTPUTS):
+    for value, out in zip(outs, outputs(policy)):
         g.nodes.append(onnx.helper.make_node("Identity", [value], [out]))
 
     def info(n, aval):
@@ -363,7 +369,7 @@ def to_onnx(policy, L, name="policy"):
             n, onnx.helper.np_dtype_to_tensor_dtype(np.dtype(aval.dtype)), dims)
     graph = onnx.helper.make_graph(
         g.nodes, name, [info(n, v.aval) for n, v in zip(INPUTS, closed.jaxpr.invars[-2:])],
-        [info(n, v.aval) for n, v in zip(OUTPUTS, closed.jaxpr.outvars)], g.inits)
+        [info(n, v.aval) for n, v in zip(outputs(policy), closed.jaxpr.outvars)], g.inits)
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                    ir_version=8, producer_name="lite-jax",
                                    doc_string=f"{name} at L={L}: see bundle.json")
@@ -372,7 +378,7 @@ def to_onnx(policy, L, name="policy"):
 
 
 def onnx_max_abs_diff(policy, L, model_bytes, batch=3, seed=0):
-    """max |ONNX - JAX| over mean, log_std and value on random observations (onnxruntime, CPU)."""
+    """max |ONNX - JAX| over the head, log_std and value on random observations (onnxruntime, CPU)."""
     import onnxruntime as ort
     rng = np.random.default_rng(seed)
     maps = rng.integers(0, 2, (batch, N_CHANNELS, L, L), dtype=np.uint8)
@@ -380,7 +386,7 @@ def onnx_max_abs_diff(policy, L, model_bytes, batch=3, seed=0):
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     sess = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
-    got = sess.run(list(OUTPUTS), {"maps": maps, "orientation": orientation})
+    got = sess.run(list(outputs(policy)), {"maps": maps, "orientation": orientation})
     want = jax.jit(jax.vmap(policy))(maps, orientation)
     return max(float(np.max(np.abs(np.asarray(w) - o))) for w, o in zip(want, got))
 

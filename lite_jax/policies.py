@@ -1,6 +1,7 @@
 """Exploration policies pi_theta(a_t | o_t): LITE-2D (paper V-B), its ablations, and ANS Global.
 
-Every policy maps ONE observation to (mean [2], log_std [2], value []):
+Every policy maps ONE observation to (head, log_std [2], value []), head the mean [2] of a
+``SquashedNormal`` (every policy but lite2d_mixture) or the patch logits [P^2] of a ``PatchMixture``:
   maps:        uint8 [8, L, L] in {0, 1}: local (obstacle, explored, position, trail), then the same
                four of the global map max-pooled to L x L (envs.world.Observation); cast to the
                parameters' dtype (float32).
@@ -46,6 +47,66 @@ def normal_entropy(log_std):
     return jnp.sum(log_std + 0.5 * (1.0 + math.log(2 * math.pi)), axis=-1)
 
 
+# --- goal distributions: what a policy's first output parametrises -------------------------------
+# Both act on batches (leading dims) of (head, log_std); ``sample`` draws its noise with the shape
+# of the batch it is given, so PPO (vmapped over per-env keys) and eval.py reproduce earlier runs.
+class SquashedNormal:
+    """u ~ N(mean, exp(log_std)) per coordinate; goal = sigmoid(u) * L (ANS's convention)."""
+
+    @staticmethod
+    def sample(key, mean, log_std, std_scale=1.0):
+        if std_scale == 0:
+            return mean
+        return mean + std_scale * jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+    log_prob = staticmethod(lambda mean, log_std, u: normal_log_prob(u, mean, log_std))
+    entropy = staticmethod(lambda mean, log_std: normal_entropy(log_std))
+    goal = staticmethod(goal_from_sample)
+
+
+def patch_centres(P):
+    """(x, y) = (col + 0.5, row + 0.5) / P of the P^2 patches in row-major order: map-side units."""
+    c = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P
+    return jnp.stack([jnp.tile(c, P), jnp.repeat(c, P)], -1)
+
+
+class PatchMixture:
+    """u ~ sum_i p_i N(c_i, diag exp(log_std)^2), p = softmax(logits) over the P^2 patches and c_i
+    their centres, u in units of the local map's side; goal = u * L clipped to the map. The policy
+    makes a goal sharp by its logits (as fast as any output moves) and keeps several frontiers in
+    one distribution, where a Normal's mean falls between them. ``entropy`` is H(p) + H(Normal),
+    the mixture's entropy when its components do not overlap (an upper bound otherwise)."""
+
+    @staticmethod
+    def sample(key, logits, log_std, std_scale=1.0):
+        centres = patch_centres(math.isqrt(logits.shape[-1]))
+        if std_scale == 0:
+            return centres[jnp.argmax(logits, -1)]
+        k_patch, k_noise = jax.random.split(key)
+        c = centres[jax.random.categorical(k_patch, logits, -1)]
+        return c + std_scale * jnp.exp(log_std) * jax.random.normal(k_noise, c.shape)
+
+    @staticmethod
+    def log_prob(logits, log_std, u):
+        centres = patch_centres(math.isqrt(logits.shape[-1]))          # [K, 2]
+        per_patch = normal_log_prob(u[..., None, :], centres, log_std[..., None, :])   # [..., K]
+        return jax.nn.logsumexp(jax.nn.log_softmax(logits, -1) + per_patch, -1)
+
+    @staticmethod
+    def entropy(logits, log_std):
+        logp = jax.nn.log_softmax(logits, -1)
+        return -jnp.sum(jnp.exp(logp) * logp, -1) + normal_entropy(log_std)
+
+    @staticmethod
+    def goal(u, L):
+        return jnp.clip(u * L, 0.0, L - 1e-3)
+
+
+def goal_distribution(policy):
+    """The distribution a policy's first two outputs parametrise."""
+    return PatchMixture if getattr(policy, "mixture", False) else SquashedNormal
+
+
 def _mlp(layers, x):
     """Linear layers with ReLU between them (none after the last)."""
     for layer in layers[:-1]:
@@ -70,6 +131,8 @@ class Lite2D:
     orientation=False (w.o. Orientation): no orientation embedding.
     state_std=True: log_std = the learned vector + STD_RANGE * tanh(std_head(h) / STD_RANGE), h
     as the value branch's input; std_head starts at zero, so training starts from the constant.
+    mixture=True: the goal branch's patch logits are the output (``PatchMixture``: a goal near
+    one patch's centre, std half a patch to start), not their soft-argmax.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
@@ -84,14 +147,16 @@ class Lite2D:
     std_head: Linear | None  # state_std: d_in -> 2, added to log_std
     attention: bool = static_field(default=True)
     orientation: bool = static_field(default=True)
+    mixture: bool = static_field(default=False)
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
              d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
-             goal_std=GOAL_STD_INIT):
-        if state_std and not attention:
-            raise ValueError("Lite2D: state_std needs attention=True (the pooled tokens)")
+             mixture=False, goal_std=None):
+        for on, what in ((state_std, "state_std"), (mixture, "mixture")):
+            if on and not attention:
+                raise ValueError(f"Lite2D: {what} needs attention=True (the tokens)")
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
@@ -117,8 +182,11 @@ class Lite2D:
                   Linear.init(jax.random.fold_in(kc, 1), hidden, 1, orthogonal(1.0)))
         # a key of its own, so the other layers' initial weights are those of state_std=False
         std_head = Linear.init(jax.random.fold_in(key, 1), d_in, 2, orthogonal(0.0)) if state_std else None
+        if goal_std is None:   # the mixture's: half a patch (its components then tile the map)
+            goal_std = 0.5 / P if mixture else GOAL_STD_INIT
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
-                      jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention, orientation)
+                      jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention,
+                      orientation, mixture)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -148,15 +216,19 @@ class Lite2D:
         n = t.shape[0]
         P = math.isqrt(n)
         per_token = jnp.concatenate([t] + [jnp.broadcast_to(x, (n, x.shape[-1])) for x in o], -1)
-        p = jax.nn.softmax(_mlp(self.actor, per_token)[:, 0]).reshape(P, P)   # [row, col]
-        centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P                 # patch centres / L
-        xy = jnp.stack([p.sum(0) @ centre, p.sum(1) @ centre])                 # (x, y) = (col, row)
-        mean = jnp.log(xy) - jnp.log1p(-xy)            # sigmoid(mean) * L is the soft-argmax
+        logits = _mlp(self.actor, per_token)[:, 0]                             # row-major patches
+        if self.mixture:
+            head = logits
+        else:
+            p = jax.nn.softmax(logits).reshape(P, P)                           # [row, col]
+            centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P              # patch centres / L
+            xy = jnp.stack([p.sum(0) @ centre, p.sum(1) @ centre])             # (x, y) = (col, row)
+            head = jnp.log(xy) - jnp.log1p(-xy)        # sigmoid(mean) * L is the soft-argmax
         h = jnp.concatenate([t.mean(0)] + o)
         log_std = self.log_std
         if self.std_head is not None:
             log_std = log_std + STD_RANGE * jnp.tanh(self.std_head(h) / STD_RANGE)
-        return mean, log_std, _mlp(self.critic, h)[0]
+        return head, log_std, _mlp(self.critic, h)[0]
 
 
 # --- ANS Global policy (Chaplot et al. 2020), the paper's learned baseline ------------------------
@@ -212,6 +284,7 @@ POLICIES = {
     "lite2d_no_attention": lambda key, L, **kw: Lite2D.init(key, L, attention=False, **kw),
     "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
     "lite2d_state_std": lambda key, L, **kw: Lite2D.init(key, L, state_std=True, **kw),
+    "lite2d_mixture": lambda key, L, **kw: Lite2D.init(key, L, mixture=True, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
 }
 

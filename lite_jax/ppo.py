@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.pytree import pytree_dataclass
-from lite_jax.policies import goal_from_sample, normal_entropy, normal_log_prob
+from lite_jax.policies import goal_distribution
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,11 +100,11 @@ def make_update(world, optimiser, cfg, mesh=None):
         def step(carry, _):
             env_state, obs, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            mean, log_std, value = evaluate(ts.policy, obs)
-            noise = jax.vmap(lambda k: jax.random.normal(k, (2,)))(env_keys(k_act))
-            u = mean + jnp.exp(log_std) * noise
-            logp = normal_log_prob(u, mean, log_std)
-            goal = goal_from_sample(u, L)
+            head, log_std, value = evaluate(ts.policy, obs)
+            dist = goal_distribution(ts.policy)
+            u = jax.vmap(dist.sample)(env_keys(k_act), head, log_std)
+            logp = dist.log_prob(head, log_std, u)
+            goal = dist.goal(u, L)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
@@ -116,8 +116,9 @@ def make_update(world, optimiser, cfg, mesh=None):
         return env_state, obs, key, traj
 
     def loss_fn(policy, batch):
-        mean, log_std, value = evaluate(policy, batch["obs"])
-        logp = normal_log_prob(batch["u"], mean, log_std)
+        head, log_std, value = evaluate(policy, batch["obs"])
+        dist = goal_distribution(policy)
+        logp = dist.log_prob(head, log_std, batch["u"])
         ratio = jnp.exp(logp - batch["logp"])
         adv = batch["adv"]
         mu = pmean(adv.mean())   # normalised over the whole minibatch, on every device
@@ -125,7 +126,7 @@ def make_update(world, optimiser, cfg, mesh=None):
         pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
         v_clip = batch["value"] + jnp.clip(value - batch["value"], -cfg.clip_eps, cfg.clip_eps)
         vf = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (v_clip - batch["ret"]) ** 2).mean()
-        ent = normal_entropy(log_std).mean()
+        ent = dist.entropy(head, log_std).mean()
         total = pg + cfg.vf_coef * vf - cfg.ent_coef * ent
         return total, dict(policy_loss=pg, value_loss=vf, entropy=ent,
                            approx_kl=((ratio - 1) - jnp.log(ratio)).mean())

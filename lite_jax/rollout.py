@@ -57,13 +57,13 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
 
 def policy_goals(policy, L, std_scale=1.0):
     """A learned policy as an explorer: goals sampled from it with its std times ``std_scale``
-    (1: as in training; 0: its mean goal)."""
-    from lite_jax.policies import goal_from_sample
+    (1: as in training; 0: its mean goal, a mixture's most likely patch centre)."""
+    from lite_jax.policies import goal_distribution
+    dist = goal_distribution(policy)
 
     def choose(key, obs):
-        mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        noise = 0.0 if std_scale == 0 else std_scale * jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-        return goal_from_sample(mean + noise, L)
+        head, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
+        return dist.goal(dist.sample(key, head, log_std, std_scale), L)
     return choose
 
 

@@ -200,14 +200,16 @@ def test_lite2d_tokens_at_paper_size():
 
 
 @pytest.mark.parametrize("name,L", [(n, L) for n in sorted(pol.POLICIES) for L in (48, 240)
-                                    if not (n == "lite2d_state_std" and L == 240)])   # as lite2d's
-def test_policies_run(name, L):
+                                    if not (n in ("lite2d_state_std", "lite2d_mixture") and L == 240)])
+def test_policies_run(name, L):    # state_std and mixture change only the head: L=240 as lite2d's
     model = policy(name, L)
     rng = np.random.default_rng(8)
     maps, o = random_maps(rng, L, batch=3), jnp.asarray([0, 35, 71], jnp.int32)
-    mean, log_std, value = apply(model, maps, o)
-    assert mean.shape == (3, 2) and log_std.shape == (3, 2) and value.shape == (3,)
-    assert all(np.all(np.isfinite(x)) for x in (mean, log_std, value))
+    head, log_std, value = apply(model, maps, o)
+    mixture = pol.goal_distribution(model) is pol.PatchMixture
+    assert head.shape == ((3, (L // 16) ** 2) if mixture else (3, 2))
+    assert log_std.shape == (3, 2) and value.shape == (3,)
+    assert all(np.all(np.isfinite(x)) for x in (head, log_std, value))
     assert jax.eval_shape(model.features, maps[0]).shape[:2] == (L // 16, L // 16)
 
 
@@ -298,3 +300,71 @@ def test_lite2d_learns_blob_centroid():
     after = float(loss_fn(trained, *test))
     print(f"blob centroid MSE: {before:.4f} -> {after:.4f}")
     assert after < before / 10
+
+
+# --- the patch mixture (lite2d_mixture's goal distribution) -----------------------------------
+def mixture_log_prob_numpy(logits, log_std, u):
+    """log sum_i softmax(logits)_i N(u; c_i, diag exp(log_std)^2), one example, by loops."""
+    P = math.isqrt(len(logits))
+    w = np.exp(logits - logits.max())
+    w /= w.sum()
+    total = 0.0
+    for i in range(P * P):
+        c = np.array([(i % P + 0.5) / P, (i // P + 0.5) / P])
+        s = np.exp(log_std)
+        total += w[i] * np.prod(np.exp(-0.5 * ((u - c) / s) ** 2) / (s * math.sqrt(2 * math.pi)))
+    return math.log(total)
+
+
+def test_patch_mixture_matches_numpy():
+    rng = np.random.default_rng(11)
+    logits = rng.normal(0, 2, (6, 16)).astype(np.float32)
+    log_std = rng.uniform(-3, -1, (6, 2)).astype(np.float32)
+    u = rng.uniform(-0.1, 1.1, (6, 2)).astype(np.float32)
+    got = pol.PatchMixture.log_prob(jnp.asarray(logits), jnp.asarray(log_std), jnp.asarray(u))
+    want = [mixture_log_prob_numpy(*x) for x in zip(logits, log_std, u)]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    p = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    h = -(p * np.log(p)).sum(-1) + (log_std + 0.5 * (1 + math.log(2 * math.pi))).sum(-1)
+    np.testing.assert_allclose(pol.PatchMixture.entropy(jnp.asarray(logits), jnp.asarray(log_std)), h,
+                               rtol=1e-5, atol=1e-5)
+    # the mode (std scale 0) is the most likely patch's centre: patch 6 of 4 x 4 is (col 2, row 1)
+    one_hot = jnp.zeros(16).at[6].set(5.0)
+    np.testing.assert_allclose(pol.PatchMixture.sample(None, one_hot, jnp.zeros(2), 0.0),
+                               [2.5 / 4, 1.5 / 4])
+
+
+def test_patch_mixture_samples_follow_its_density():
+    """The share of samples in each patch equals the density's integral over it, and the density
+    integrates to 1: sample and log_prob describe the same distribution."""
+    rng = np.random.default_rng(12)
+    logits, log_std = jnp.asarray(rng.normal(0, 1.5, 9), jnp.float32), jnp.log(jnp.array([0.12, 0.07]))
+    n = 40_000
+    u = jax.vmap(pol.PatchMixture.sample, (0, None, None))(jax.random.split(jax.random.key(3), n),
+                                                           logits, log_std)
+    g = np.linspace(-0.75, 1.75, 501)
+    h = g[1] - g[0]
+    xy = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+    dens = np.exp(jax.vmap(pol.PatchMixture.log_prob, (None, None, 0))(logits, log_std, jnp.asarray(xy)))
+    assert abs(dens.sum() * h * h - 1) < 1e-3
+    cell = lambda v: np.clip(np.floor(v * 3), -1, 3).astype(int)   # -1 / 3: outside the map
+    want = np.zeros((5, 5))
+    np.add.at(want, (cell(xy[:, 1]) + 1, cell(xy[:, 0]) + 1), dens * h * h)
+    got = np.zeros((5, 5))
+    np.add.at(got, (cell(np.asarray(u[:, 1])) + 1, cell(np.asarray(u[:, 0])) + 1), 1.0 / n)
+    np.testing.assert_allclose(got, want, atol=0.01)
+    assert want[1:4, 1:4].min() > 0.005 and np.ptp(want[1:4, 1:4]) > 0.2   # every patch, not uniform
+
+
+def test_untrained_mixture_spreads_goals_like_random_goals():
+    """At init the patch logits are near 0 and the std half a patch: the goal density is about
+    uniform over the local map (as the Normal policies' logistic std makes theirs) between the
+    outer patch centres; beyond them it falls to about half at the map's edge."""
+    model = policy("lite2d_mixture", 48)
+    rng = np.random.default_rng(13)
+    head, log_std, _ = apply(model, random_maps(rng, 48, batch=2), jnp.asarray([3, 40], jnp.int32))
+    assert head.shape == (2, 9) and np.allclose(np.exp(log_std), 0.5 / 3)
+    g = np.linspace(1 / 6, 5 / 6, 20)                   # between the outer patch centres
+    xy = jnp.asarray(np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), jnp.float32)
+    dens = np.exp(jax.vmap(pol.PatchMixture.log_prob, (None, None, 0))(head[0], log_std[0], xy))
+    assert 0.8 < dens.min() and dens.max() < 1.2
