@@ -118,7 +118,7 @@ def progress(it, total, m):
     done = int(24 * it / total)
     line = (f"[{'#' * done}{'.' * (24 - done)}] {it}/{total}  frames {m['frames']:,}  "
             f"{m['fps']:,.0f} f/s  ep CR {m['episode_coverage']:.3f}  reward {m['reward']:.3f}  "
-            f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.2f}")
+            f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.3g}")
     tty = sys.stdout.isatty()
     print(("\r" + line + "\x1b[K") if tty else line, end="\n" if not tty or it == total else "", flush=True)
 

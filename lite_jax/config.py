@@ -16,7 +16,7 @@ class TrainConfig:
     refresh_every: int = 10        # iterations between bank refreshes
     iterations: int = 60
     lr: float = 3e-4
-    goal_std: float = 0.0          # initial pre-squash std of the goal; 0: the policy's (pi / sqrt 3)
+    goal_std: float = 0.0          # initial goal std (pre-squash; lite2d_mixture: map sides); 0: the policy's
     log_std_lr: float = 0.0        # learning rate of the goal's log_std; 0: lr (Adam moves a leaf ~lr per step)
     goal_std_final: float = 0.0    # > 0: the goal std is not learned but annealed, geometrically, to this
     max_grad_norm: float = 0.5

@@ -5,9 +5,10 @@
 The ONNX graph (opset 18) is converted from the policy's jaxpr primitive by primitive (jax2onnx
 pulls in flax), so any policy of lite_jax.policies.POLICIES converts; a primitive without a rule
 is an error naming it. Inputs: maps uint8 [B, 8, L, L], orientation int32 [B]; outputs: mean
-[B, 2] (lite2d_mixture: logits [B, P^2]), log_std [B, 2], value [B]; B is dynamic; the weights are initializers named by their tree
-paths, as in weights.safetensors. onnx and onnxruntime are optional (pip install -e ".[export]");
-with onnxruntime the graph is checked against JAX before it is written.
+[B, 2] (lite2d_mixture: logits [B, P^2]), log_std [B, 2], value [B]; B is dynamic; the weights
+are initializers named by their tree paths, as in weights.safetensors. onnx and onnxruntime are
+optional (pip install -e ".[export]"); with onnxruntime the graph is checked against JAX before it
+is written.
 """
 import argparse
 import os
