@@ -30,6 +30,27 @@ def test_ppo_learns_a_tiny_task():
     assert int(ts.frames) == 40 * 64 * 4
 
 
+def test_ppo_learns_a_tiny_task_with_the_patch_mixture():
+    """lite2d_mixture's goal distribution end to end: the mixture log-density's gradient moves
+    the patch logits to the target's patch (4 patches at L=32)."""
+    import dataclasses
+    from lite_jax.policies import Lite2D
+    env = GoalBandit()
+    env.config = dataclasses.replace(env.config, L=32)
+    cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
+    policy = Lite2D.init(jax.random.PRNGKey(0), 32, channels=(8, 16, 16, 32), d=32, depth=1, heads=2,
+                         hidden=32, mixture=True)
+    opt = adamw(1e-3, max_grad_norm=1.0)
+    ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+    update = jax.jit(make_update(env, opt, cfg))
+    rewards = []
+    for _ in range(15):
+        ts, m = update(ts, None)
+        rewards.append(float(m["reward"]))
+    assert np.mean(rewards[:3]) < -0.3
+    assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.1, rewards
+
+
 def gae_numpy(reward, value, cut, last_value, gamma, lam):
     adv, a, nxt = np.zeros_like(reward), 0.0, last_value
     for t in reversed(range(len(reward))):
