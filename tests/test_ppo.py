@@ -1,4 +1,5 @@
 """PPO, checkpoints and configs."""
+import dataclasses
 import math
 
 import jax
@@ -9,22 +10,28 @@ import pytest
 from lite_jax import checkpoint
 from lite_jax.config import load_config
 from lite_jax.optim import adamw
-from lite_jax.policies import make_policy
+from lite_jax.policies import Lite2D, make_policy
 from lite_jax.ppo import PPOConfig, gae, init_train_state, make_update
 from tests.helpers import GoalBandit
 
 
-def test_ppo_learns_a_tiny_task():
+def learn_goal_bandit(policy, iterations, L=16):
+    """PPO on the GoalBandit at L: the mean reward of every iteration, and the final state."""
     env = GoalBandit()
+    env.config = dataclasses.replace(env.config, L=L)
     cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
-    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64)
     opt = adamw(1e-3, max_grad_norm=1.0)
     ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
     update = jax.jit(make_update(env, opt, cfg))
     rewards = []
-    for _ in range(40):
+    for _ in range(iterations):
         ts, m = update(ts, None)
         rewards.append(float(m["reward"]))
+    return rewards, ts
+
+
+def test_ppo_learns_a_tiny_task():
+    rewards, ts = learn_goal_bandit(make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64), 40)
     assert np.mean(rewards[:3]) < -0.35
     assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15   # clearly learned where the target is
     assert int(ts.frames) == 40 * 64 * 4
@@ -33,20 +40,9 @@ def test_ppo_learns_a_tiny_task():
 def test_ppo_learns_a_tiny_task_with_the_patch_mixture():
     """lite2d_mixture's goal distribution end to end: the mixture log-density's gradient moves
     the patch logits to the target's patch (4 patches at L=32)."""
-    import dataclasses
-    from lite_jax.policies import Lite2D
-    env = GoalBandit()
-    env.config = dataclasses.replace(env.config, L=32)
-    cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
     policy = Lite2D.init(jax.random.PRNGKey(0), 32, channels=(8, 16, 16, 32), d=32, depth=1, heads=2,
                          hidden=32, mixture=True)
-    opt = adamw(1e-3, max_grad_norm=1.0)
-    ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
-    update = jax.jit(make_update(env, opt, cfg))
-    rewards = []
-    for _ in range(15):
-        ts, m = update(ts, None)
-        rewards.append(float(m["reward"]))
+    rewards, _ = learn_goal_bandit(policy, 15, L=32)
     assert np.mean(rewards[:3]) < -0.3
     assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.1, rewards
 
