@@ -23,7 +23,7 @@ from jax.extend.core import ClosedJaxpr, Jaxpr, Literal
 from envs.world import ORIENTATION_BINS
 from lite_jax import checkpoint
 from lite_jax.bundle import BUNDLE_JSON, ONNX, WEIGHTS, save_bundle
-from lite_jax.policies import N_CHANNELS, PatchMixture, goal_distribution, make_policy
+from lite_jax.policies import N_CHANNELS, goal_distribution, make_policy
 
 OPSET = 18
 TOLERANCE = 1e-4     # max abs difference ONNX vs JAX on random observations
@@ -32,7 +32,7 @@ INPUTS = ("maps", "orientation")
 
 def outputs(policy):
     """The graph's output names: the goal distribution's head, log_std, value."""
-    return ("logits" if goal_distribution(policy) is PatchMixture else "mean", "log_std", "value")
+    return (goal_distribution(policy).HEAD, "log_std", "value")
 
 CALLS = {"jit", "pjit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call",
          "checkpoint", "remat"}     # primitives that call an inner jaxpr: inlined

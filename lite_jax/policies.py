@@ -53,6 +53,7 @@ def normal_entropy(log_std):
 # of the batch it is given, so PPO (vmapped over per-env keys) and eval.py reproduce earlier runs.
 class SquashedNormal:
     """u ~ N(mean, exp(log_std)) per coordinate; goal = sigmoid(u) * L (ANS's convention)."""
+    HEAD = "mean"        # the name of the policy's first output (bundle.json, ONNX)
 
     @staticmethod
     def sample(key, mean, log_std, std_scale=1.0):
@@ -77,6 +78,7 @@ class PatchMixture:
     makes a goal sharp by its logits (as fast as any output moves) and keeps several frontiers in
     one distribution, where a Normal's mean falls between them. ``entropy`` is H(p) + H(Normal),
     the mixture's entropy when its components do not overlap (an upper bound otherwise)."""
+    HEAD = "logits"
 
     @staticmethod
     def sample(key, logits, log_std, std_scale=1.0):
