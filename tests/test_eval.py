@@ -241,3 +241,31 @@ def test_goal_std_scale_scales_the_pre_squash_noise():
     assert np.abs(u[1.0] - mean).max() > 0.1                             # the noise is there
     assert ev.goal_label(0.0) == " (mean goal)" and ev.goal_label(0.5) == " (goal std x0.5)"
     assert ev.goal_label(1.0) == ""
+
+
+def test_leftovers_finds_the_pockets_and_where_they_lie():
+    """Two unexplored explorable pockets, one inside the agent's local window and one outside
+    it, plus a one-cell sliver below the pocket size: their area, count, the share outside the
+    window and the median distance are those counted by hand."""
+    from envs import floor as fl
+    from envs.sensor import EXPLORED
+    from lite_jax.leftovers import leftovers, stalled
+    M, L, res = 64, 16, 0.5
+    cells = np.full((M, M), fl.EXPLORABLE, np.uint8)
+    belief = np.full((M, M), EXPLORED, np.uint8)
+    belief[10:12, 10:14] = 0          # 8 cells inside the window (rows/cols 2..17 of pose 10, 10)
+    belief[40:44, 40:44] = 0          # 16 cells outside it
+    belief[0, 63] = 0                 # a 1-cell sliver (0.25 m^2 < 1 m^2): not a pocket
+    cells[30, 30] = 0                 # not explorable: never missing
+    belief[30, 30] = 0
+    pose = np.array([10.0, 10.0, 0.0])
+    out = leftovers(cells, belief, pose, L, res, min_pocket_m2=1.0)
+    assert out["missing_m2"] == pytest.approx(25 * res ** 2)
+    assert out["pockets"] == 2
+    assert out["outside_window"] == pytest.approx(17 / 25)
+    rr, cc = np.nonzero(((cells & fl.EXPLORABLE) > 0) & (belief == 0))
+    d = [np.hypot(r + 0.5 - 10, c + 0.5 - 10) * res for r, c in zip(rr, cc)]
+    assert out["median_dist_m"] == pytest.approx(np.median(d))
+    assert leftovers(cells, np.full((M, M), EXPLORED, np.uint8), pose, L, res)["missing_m2"] == 0
+    # coverage after each decision: gains 5, 0.2, 0.3, 2 -> 2 of the last 3 under 0.5 m^2
+    assert stalled([5.0, 5.2, 5.5, 7.5, 7.5], 4, last=3) == pytest.approx(2 / 3)

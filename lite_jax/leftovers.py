@@ -1,0 +1,94 @@
+"""Where the rest of a floor lies when an episode ends short of success (RESULTS.md, "Why LITE-2D
+does not finish floors").
+
+  python -m lite_jax.leftovers --checkpoint lite_jax/bundles/lite2d --methods nearest_frontier \
+      --split val --floors 32 --seed 1
+
+Every explorer runs one episode per procedural hm3d floor (the same floors and keys for each);
+for the episodes that end at or below the success coverage it prints, from the final belief: the
+explorable area still unexplored (m^2), in how many pockets (8-connected, at least
+``min_pocket_m2``), the share of it outside the final local window (L x L, centred on the agent:
+where no goal can be placed) and its median distance from the agent, and the share of the last
+10 decisions that gained under 0.5 m^2.
+"""
+import argparse
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import floor as fl
+from envs.procedural import generate_split
+from envs.sensor import EXPLORED
+from envs.world import EnvParams, World, WorldConfig
+
+
+def leftovers(cells, belief, pose, L, cell_size, min_pocket_m2=0.16):
+    """The unexplored explorable cells of one floor: {missing_m2, pockets, outside_window,
+    median_dist_m}. ``cells``/``belief`` [M, M] uint8, ``pose`` (row, col, ...) in cells."""
+    miss = ((cells & fl.EXPLORABLE) > 0) & ((belief & EXPLORED) == 0)
+    rr, cc = np.nonzero(miss)
+    if not len(rr):
+        return {"missing_m2": 0.0, "pockets": 0, "outside_window": 0.0, "median_dist_m": 0.0}
+    n, _, stats, _ = cv2.connectedComponentsWithStats(miss.astype(np.uint8), connectivity=8)
+    pockets = int(np.sum(stats[1:, cv2.CC_STAT_AREA] * cell_size ** 2 >= min_pocket_m2))
+    tl = np.floor(pose[:2]).astype(np.int64) - L // 2          # World.local_top_left
+    inside = (rr >= tl[0]) & (rr < tl[0] + L) & (cc >= tl[1]) & (cc < tl[1] + L)
+    d = np.hypot(rr + 0.5 - pose[0], cc + 0.5 - pose[1]) * cell_size
+    return {"missing_m2": float(len(rr) * cell_size ** 2), "pockets": pockets,
+            "outside_window": float(1 - inside.mean()), "median_dist_m": float(np.median(d))}
+
+
+def stalled(coverage_area, decisions, last=10, gain_m2=0.5):
+    """Share of an episode's last ``last`` decisions that gained under ``gain_m2``."""
+    ca = np.asarray(coverage_area[:decisions], np.float64)
+    gains = np.diff(np.concatenate([[0.0], ca]))[-last:]
+    return float(np.mean(gains < gain_m2))
+
+
+def main(argv=None):
+    from lite_jax.bundle import load_bundle
+    from lite_jax.explorers import BASELINES
+    from lite_jax.rollout import learned_goals, record_episodes
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", action="append", default=[], help="a bundle directory (repeatable)")
+    p.add_argument("--methods", default="nearest_frontier", help="comma-separated baselines")
+    p.add_argument("--split", default="val", choices=("train", "val", "test"))
+    p.add_argument("--floors", type=int, default=32)
+    p.add_argument("--seed", type=int, default=1)
+    a = p.parse_args(argv)
+    explorers, cfg = [], WorldConfig(L=240, M=480)
+    for path in a.checkpoint:
+        policy, spec = load_bundle(path)
+        cfg = WorldConfig(**spec["world"])
+        explorers.append((path, lambda w, policy=policy: learned_goals(policy, w)))
+    world = World(cfg)
+    for m in filter(None, a.methods.split(",")):
+        if m not in BASELINES:
+            raise SystemExit(f"--methods: unknown {m!r}; valid: {', '.join(BASELINES)}")
+        explorers.append((BASELINES[m][0], lambda w, m=m: BASELINES[m][1](w)))
+    params = EnvParams.from_floors(generate_split("hm3d", a.split, 0, a.floors, M=cfg.M))
+    cells, ids = np.asarray(params.floors.cells), jnp.arange(a.floors)
+    print(f"hm3d {a.split} floors 0-{a.floors - 1}, seed {a.seed}, L={cfg.L} M={cfg.M}")
+    for label, make in explorers:
+        choose = make(world)
+        cur, snaps = jax.device_get(jax.jit(lambda k: record_episodes(
+            world, params, choose, k, ids, a.floors))(jax.random.PRNGKey(a.seed)))
+        ends = cur["frames"][-1] // cfg.frames_per_goal
+        cr = cur["coverage_ratio"][-1]
+        failed = [j for j in range(a.floors) if cr[j] <= cfg.success_coverage]
+        rows = [dict(leftovers(cells[j], snaps["belief"][ends[j], j], snaps["pose"][ends[j], j], cfg.L,
+                               cfg.cell_size), stalled=stalled(cur["coverage_area"][:, j], ends[j]))
+                for j in failed]
+        mean = {k: np.mean([r[k] for r in rows]) if rows else float("nan") for k in
+                ("missing_m2", "pockets", "outside_window", "median_dist_m", "stalled")}
+        print(f"{label}: CR {cr.mean():.3f}, SR {1 - len(failed) / a.floors:.3f}; {len(failed)} episodes "
+              f"short of success: missing {mean['missing_m2']:.1f} m^2 in {mean['pockets']:.1f} pockets, "
+              f"{mean['outside_window']:.2f} of it outside the final local window, median "
+              f"{mean['median_dist_m']:.2f} m from the agent; last 10 decisions gaining < 0.5 m^2: "
+              f"{mean['stalled']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
