@@ -24,16 +24,17 @@ from envs.sensor import EXPLORED
 from envs.world import EnvParams, World, WorldConfig
 
 
-def leftovers(cells, belief, pose, L, cell_size, min_pocket_m2=0.16):
+def leftovers(cells, belief, pose, top_left, L, cell_size, min_pocket_m2=0.16):
     """The unexplored explorable cells of one floor: {missing_m2, pockets, outside_window,
-    median_dist_m}. ``cells``/``belief`` [M, M] uint8, ``pose`` (row, col, ...) in cells."""
+    median_dist_m}. ``cells``/``belief`` [M, M] uint8, ``pose`` (row, col, ...) in cells,
+    ``top_left`` the local window's (``World.local_top_left``)."""
     miss = ((cells & fl.EXPLORABLE) > 0) & ((belief & EXPLORED) == 0)
     rr, cc = np.nonzero(miss)
     if not len(rr):
         return {"missing_m2": 0.0, "pockets": 0, "outside_window": 0.0, "median_dist_m": 0.0}
     n, _, stats, _ = cv2.connectedComponentsWithStats(miss.astype(np.uint8), connectivity=8)
     pockets = int(np.sum(stats[1:, cv2.CC_STAT_AREA] * cell_size ** 2 >= min_pocket_m2))
-    tl = np.floor(pose[:2]).astype(np.int64) - L // 2          # World.local_top_left
+    tl = np.asarray(top_left)
     inside = (rr >= tl[0]) & (rr < tl[0] + L) & (cc >= tl[1]) & (cc < tl[1] + L)
     d = np.hypot(rr + 0.5 - pose[0], cc + 0.5 - pose[1]) * cell_size
     return {"missing_m2": float(len(rr) * cell_size ** 2), "pockets": pockets,
@@ -78,9 +79,12 @@ def main(argv=None):
         ends = cur["frames"][-1] // cfg.frames_per_goal
         cr = cur["coverage_ratio"][-1]
         failed = [j for j in range(a.floors) if cr[j] <= cfg.success_coverage]
-        rows = [dict(leftovers(cells[j], snaps["belief"][ends[j], j], snaps["pose"][ends[j], j], cfg.L,
-                               cfg.cell_size), stalled=stalled(cur["coverage_area"][:, j], ends[j]))
-                for j in failed]
+        rows = []
+        for j in failed:
+            pose = snaps["pose"][ends[j], j]
+            rows.append(dict(leftovers(cells[j], snaps["belief"][ends[j], j], pose,
+                                       world.local_top_left(pose), cfg.L, cfg.cell_size),
+                             stalled=stalled(cur["coverage_area"][:, j], ends[j])))
         mean = {k: np.mean([r[k] for r in rows]) if rows else float("nan") for k in
                 ("missing_m2", "pockets", "outside_window", "median_dist_m", "stalled")}
         print(f"{label}: CR {cr.mean():.3f}, SR {1 - len(failed) / a.floors:.3f}; {len(failed)} episodes "

@@ -10,10 +10,9 @@ The action a_t is a global goal (x, y) = (col, row) in the local L x L map. The 
 diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
 sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO
 takes the log-prob (``normal_log_prob``) of u, not of the squashed goal, so no change-of-variables
-term is needed. log_std is a learnable,
-state-independent vector (PPO convention), initialised at log(pi / sqrt 3): the std of the
-logistic distribution, whose sigmoid is uniform, so an untrained policy spreads its goals over
-the local map about as the random-goal explorer does. LITE-2D with state_std=True adds a
+term is needed. log_std is a learnable, state-independent vector (PPO convention), initialised
+at log(pi / sqrt 3): the std of the logistic distribution, whose sigmoid is uniform, so an
+untrained policy spreads its goals over the local map about as the random-goal explorer does. LITE-2D with state_std=True adds a
 state-dependent part (a zero-initialised linear map of the pooled tokens, bounded to +-2), so
 the policy can be sharp where it knows the goal and wide where it does not.
 """

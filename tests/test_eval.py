@@ -259,13 +259,14 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     cells[30, 30] = 0                 # not explorable: never missing
     belief[30, 30] = 0
     pose = np.array([10.0, 10.0, 0.0])
-    out = leftovers(cells, belief, pose, L, res, min_pocket_m2=1.0)
+    tl = np.array([2, 2])             # World.local_top_left of pose 10, 10 at L = 16
+    out = leftovers(cells, belief, pose, tl, L, res, min_pocket_m2=1.0)
     assert out["missing_m2"] == pytest.approx(25 * res ** 2)
     assert out["pockets"] == 2
     assert out["outside_window"] == pytest.approx(17 / 25)
     rr, cc = np.nonzero(((cells & fl.EXPLORABLE) > 0) & (belief == 0))
     d = [np.hypot(r + 0.5 - 10, c + 0.5 - 10) * res for r, c in zip(rr, cc)]
     assert out["median_dist_m"] == pytest.approx(np.median(d))
-    assert leftovers(cells, np.full((M, M), EXPLORED, np.uint8), pose, L, res)["missing_m2"] == 0
+    assert leftovers(cells, np.full((M, M), EXPLORED, np.uint8), pose, tl, L, res)["missing_m2"] == 0
     # coverage after each decision: gains 5, 0.2, 0.3, 2 -> 2 of the last 3 under 0.5 m^2
     assert stalled([5.0, 5.2, 5.5, 7.5, 7.5], 4, last=3) == pytest.approx(2 / 3)
