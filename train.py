@@ -220,7 +220,7 @@ def main(argv=None):
     ids = jnp.arange(tc.eval_floors)
 
     ev = jax.jit(lambda choose, k: run_episodes(world, val, choose, k, ids), static_argnums=0)
-    cr_policy = float(ev(policy_goals(policy, wc.L), k_eval)[0]["coverage_ratio"].mean())
+    cr_policy = float(ev(policy_goals(policy, wc), k_eval)[0]["coverage_ratio"].mean())
     cr_random = float(ev(random_goals(wc.L), k_eval)[0]["coverage_ratio"].mean())
     verdict = "above" if cr_policy > cr_random else "NOT above"
     summary = {"coverage_policy": cr_policy, "coverage_random": cr_random,

@@ -239,8 +239,8 @@ class NumpyWorld:
         c = self.c
         s = dict(s)
         tl = np.floor(s["pose"][:2]).astype(int) - c.L // 2
-        a = np.clip(np.asarray(action, np.float64), 0.0, c.L - 1e-3)
-        s["goal"], s["window"] = tl + np.array([a[1], a[0]]), tl
+        goal = tl + np.array([action[1], action[0]], np.float64)   # clipped to the window or the map
+        s["goal"], s["window"] = np.clip(goal, np.minimum(tl, 0), np.maximum(tl + c.L, c.M) - 1e-3), tl
         s["bumped"] = np.zeros((self.w.P, self.w.P), bool)
         r_f = frontier_reward(goal_frontier_distance(s["belief"], s["goal"], c.d_max), c.d_min, c.d_max)
         s["field"] = np.where(self.blocked(s), BIG, self.source(s))

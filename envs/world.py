@@ -92,6 +92,7 @@ class Observation:
     maps: jnp.ndarray         # uint8 [8, L, L] in {0, 1}: local (obstacle, explored, position,
                               # trail) then the same four of the global map max-pooled to L x L
     orientation: jnp.ndarray  # int32 [] heading in 5-degree bins, 0..71
+    window: jnp.ndarray       # int32 [2] top-left (row, col) of the local map in the global map
 
 
 @pytree_dataclass
@@ -158,7 +159,7 @@ class World:
         maps = jnp.stack(chans(local, pos_local) + chans(pooled, pos_global)).astype(jnp.uint8)
         yaw = jnp.mod(state.pose[2], 2 * jnp.pi)
         orient = jnp.floor(yaw / (2 * jnp.pi) * ORIENTATION_BINS).astype(jnp.int32) % ORIENTATION_BINS
-        return Observation(maps=maps, orientation=orient)
+        return Observation(maps=maps, orientation=orient, window=tl)
 
     def coverage(self, state, params):
         cells = params.floors.cells[state.floor_id]
@@ -247,9 +248,14 @@ class World:
 
     # --- one global step --------------------------------------------------------------------
     def goal_from_action(self, state, action):
-        """Global goal (row, col) of an action (x, y) = (col, row) in the local L x L map."""
-        a = jnp.clip(action, 0.0, self.config.L - 1e-3)
-        return self.local_top_left(state.pose).astype(jnp.float32) + jnp.stack([a[1], a[0]])
+        """Global goal (row, col) of an action (x, y) = (col, row) in local-map cells, clipped to
+        the local L x L map or the global M x M map, whichever reaches further on each side (a
+        global-goal policy's goal may lie beyond the local map; the planner then heads for the
+        reachable cell of the window nearest to it)."""
+        c = self.config
+        tl = self.local_top_left(state.pose).astype(jnp.float32)
+        goal = tl + jnp.stack([action[1], action[0]])
+        return jnp.clip(goal, jnp.minimum(tl, 0.0), jnp.maximum(tl + c.L, c.M) - 1e-3)
 
     def aim(self, state, action):
         """A new goal: the local map's window moves to the agent, the collision map is cleared and

@@ -8,7 +8,8 @@
 
   policy, spec = load_bundle("OUT_DIR")
   head, log_std, value = policy(maps, orientation)       # one observation, as in training
-  goal = goal_distribution(policy).goal(goal_distribution(policy).sample(key, head, log_std), L)
+  u = goal_distribution(policy).sample(key, head, log_std)
+  action = goal_action(policy, u, window, world_config)   # (x, y) in the local map's frame
 
 Loading needs the architectures (lite_jax.policies), not the training code nor its config.
 safetensors is written and read here by hand (8-byte little-endian header length, a JSON header
@@ -40,20 +41,29 @@ MAX_HEADER = 100 << 20      # bytes, as the safetensors reference implementation
 # the 8 x L x L stacked map m_t, in the order of envs.world.World.observe
 CHANNELS = ["local obstacle", "local explored", "local position", "local trail",
             "global obstacle", "global explored", "global position", "global trail"]
-ACTION = {
-    "convention": "goal (x, y) = (col, row) in the local L x L map = sigmoid(u) * L, "
+ACTION = {   # {map}, {S} and {origin}: see action_spec
+    "convention": "goal (x, y) = (col, row) in the {map} = sigmoid(u) * {S}, "
                   "u ~ N(mean, exp(log_std)) (diagonal)",
-    "sample": "as in training (how RESULTS.md evaluates); the mean goal is sigmoid(mean) * L",
-    "clip": "goal clipped to [0, L - 1e-3]",
-    "global_goal": "(row, col) = floor(agent (row, col)) - L // 2 + (y, x)",
+    "sample": "as in training (how RESULTS.md evaluates); the mean goal is sigmoid(mean) * {S}",
+    "clip": "goal clipped to [0, {S} - 1e-3]",
+    "global_goal": "(row, col) = {origin}(y, x)",
     "outputs": {"mean": "float32 [2]", "log_std": "float32 [2]", "value": "float32 []"},
 }
 ACTION_MIXTURE = dict(    # lite2d_mixture (policies.PatchMixture)
-    ACTION, convention="goal (x, y) = (col, row) in the local L x L map = u * L, u ~ sum_i "
+    ACTION, convention="goal (x, y) = (col, row) in the {map} = u * {S}, u ~ sum_i "
                        "softmax(logits)_i N(c_i, diag exp(log_std)^2), c_i = ((i mod P) + 0.5, "
                        "(i div P) + 0.5) / P for the P^2 logits",
-    sample="as in training (how RESULTS.md evaluates); the mean goal is c_argmax(logits) * L",
+    sample="as in training (how RESULTS.md evaluates); the mean goal is c_argmax(logits) * {S}",
     outputs={"logits": "float32 [P^2]", "log_std": "float32 [2]", "value": "float32 []"})
+
+
+def action_spec(policy):
+    """bundle.json's "action": how ``policy``'s outputs become a goal (local or global map)."""
+    spec = ACTION_MIXTURE if goal_distribution(policy) is PatchMixture else ACTION
+    where = (dict(map="global M x M map", S="M", origin="") if getattr(policy, "global_goal", False)
+             else dict(map="local L x L map", S="L", origin="floor(agent (row, col)) - L // 2 + "))
+    return {k: v.format(**where) if isinstance(v, str) else v for k, v in spec.items()}
+
 
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "BF16": jnp.bfloat16,
            "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8,
@@ -219,7 +229,7 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
                            "yaw from +col towards +row",
             "orientation_bins": ORIENTATION_BINS,
         },
-        "action": ACTION_MIXTURE if goal_distribution(policy) is PatchMixture else ACTION,
+        "action": action_spec(policy),
         "world": world,
         "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames"),
                      "preset": meta.get("config", {}).get("train", {}).get("preset")},

@@ -6,7 +6,8 @@ Every policy maps ONE observation to (head, log_std [2], value []), head the mea
                four of the global map max-pooled to L x L (envs.world.Observation); cast to the
                parameters' dtype (float32).
   orientation: int32 [] heading in 5-degree bins, 0..71.
-The action a_t is a global goal (x, y) = (col, row) in the local L x L map. The policy gives a
+The action a_t is a global goal (x, y) = (col, row) in the local L x L map (lite2d_global: in
+the global M x M map; ``goal_action`` writes either in the local map's frame). The policy gives a
 diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
 sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO
 takes the log-prob (``normal_log_prob``) of u, not of the squashed goal, so no change-of-variables
@@ -109,6 +110,17 @@ def goal_distribution(policy):
     return PatchMixture if getattr(policy, "mixture", False) else SquashedNormal
 
 
+def goal_action(policy, u, window, config):
+    """The action (x, y) in local-map cells of pre-squash samples u [..., 2]: the point u places
+    in the local L x L map or, for a global-goal policy, in the global M x M map, then written in
+    the local map's frame (``window`` [..., 2]: its top-left (row, col), Observation.window), so
+    it may lie beyond the local map."""
+    dist = goal_distribution(policy)
+    if getattr(policy, "global_goal", False):
+        return dist.goal(u, config.M) - window[..., ::-1].astype(jnp.float32)
+    return dist.goal(u, config.L)
+
+
 def _mlp(layers, x):
     """Linear layers with ReLU between them (none after the last)."""
     for layer in layers[:-1]:
@@ -135,6 +147,9 @@ class Lite2D:
     as the value branch's input; std_head starts at zero, so training starts from the constant.
     mixture=True: the goal branch's patch logits are the output (``PatchMixture``: a goal near
     one patch's centre, std half a patch to start), not their soft-argmax.
+    global_goal=True (beyond the paper, whose goal lies in the local map; ANS's long-term goal):
+    the goal is a point of the global map, each token's patch centre that of its global
+    (pooled) channels, so the policy can send the robot to what its local map no longer shows.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
@@ -150,12 +165,13 @@ class Lite2D:
     attention: bool = static_field(default=True)
     orientation: bool = static_field(default=True)
     mixture: bool = static_field(default=False)
+    global_goal: bool = static_field(default=False)
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
              d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
-             mixture=False, goal_std=None):
+             mixture=False, global_goal=False, goal_std=None):
         for on, what in ((state_std, "state_std"), (mixture, "mixture")):
             if on and not attention:
                 raise ValueError(f"Lite2D: {what} needs attention=True (the tokens)")
@@ -188,7 +204,7 @@ class Lite2D:
             goal_std = 0.5 / P if mixture else GOAL_STD_INIT
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
                       jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention,
-                      orientation, mixture)
+                      orientation, mixture, global_goal)
 
     @staticmethod
     def _features_of(cnn, maps):
@@ -287,6 +303,7 @@ POLICIES = {
     "lite2d_no_orientation": lambda key, L, **kw: Lite2D.init(key, L, orientation=False, **kw),
     "lite2d_state_std": lambda key, L, **kw: Lite2D.init(key, L, state_std=True, **kw),
     "lite2d_mixture": lambda key, L, **kw: Lite2D.init(key, L, mixture=True, **kw),
+    "lite2d_global": lambda key, L, **kw: Lite2D.init(key, L, global_goal=True, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
 }
 

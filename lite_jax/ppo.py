@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.pytree import pytree_dataclass
-from lite_jax.policies import goal_distribution
+from lite_jax.policies import goal_action, goal_distribution
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +104,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             dist = goal_distribution(ts.policy)
             u = jax.vmap(dist.sample)(env_keys(k_act), head, log_std)
             logp = dist.log_prob(head, log_std, u)
-            goal = dist.goal(u, L)
+            goal = goal_action(ts.policy, u, obs.window, world.config)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],

@@ -55,22 +55,23 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
     return curves, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, snaps)
 
 
-def policy_goals(policy, L, std_scale=1.0):
-    """A learned policy as an explorer: goals sampled from it with its std times ``std_scale``
-    (1: as in training; 0: its mean goal, a mixture's most likely patch centre)."""
-    from lite_jax.policies import goal_distribution
+def policy_goals(policy, config, std_scale=1.0):
+    """A learned policy as an explorer in a world of ``config`` (its L, M): goals sampled from it
+    with its std times ``std_scale`` (1: as in training; 0: its mean goal, a mixture's most likely
+    patch centre)."""
+    from lite_jax.policies import goal_action, goal_distribution
     dist = goal_distribution(policy)
 
     def choose(key, obs):
         head, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        return dist.goal(dist.sample(key, head, log_std, std_scale), L)
+        return goal_action(policy, dist.sample(key, head, log_std, std_scale), obs.window, config)
     return choose
 
 
 def learned_goals(policy, world, std_scale=1.0, snap=False):
     """``policy_goals``, optionally through ``explorers.frontier_snap`` (eval.py's and the runtime's
     learned explorer)."""
-    choose = policy_goals(policy, world.config.L, std_scale)
+    choose = policy_goals(policy, world.config, std_scale)
     if snap:
         from lite_jax.explorers import frontier_snap
         choose = frontier_snap(choose, world)

@@ -28,6 +28,7 @@ def box_floor(seed, M=96, size=(80, 80), boxes=8, agent_radius=0.18):
 @dataclasses.dataclass(frozen=True)
 class _Cfg:
     L: int = 16
+    M: int = 16
     frames_per_goal: int = 1
 
 
@@ -44,7 +45,7 @@ class GoalBandit:
     def _obs(self, target):
         L = self.config.L
         maps = jnp.zeros((8, L, L), jnp.uint8).at[1, target[1], target[0]].set(1)
-        return Observation(maps=maps, orientation=jnp.int32(0))
+        return Observation(maps=maps, orientation=jnp.int32(0), window=jnp.zeros(2, jnp.int32))
 
     def reset(self, key, params):
         t = jax.random.randint(key, (2,), 2, self.config.L - 2)

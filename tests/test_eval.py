@@ -232,10 +232,10 @@ def test_goal_std_scale_scales_the_pre_squash_noise():
     L, key = 32, jax.random.PRNGKey(3)
     policy = make_policy("lite2d", jax.random.PRNGKey(0), L)
     obs = SimpleNamespace(maps=jax.random.uniform(jax.random.PRNGKey(1), (3, 8, L, L)),
-                          orientation=jnp.array([0, 5, 11]))
+                          orientation=jnp.array([0, 5, 11]), window=jnp.zeros((3, 2), jnp.int32))
     mean, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
     logit = lambda g: np.log(np.asarray(g) / (L - np.asarray(g)))   # sigmoid(u) * L -> u
-    u = {s: logit(policy_goals(policy, L, s)(key, obs)) for s in (0.0, 0.5, 1.0)}
+    u = {s: logit(policy_goals(policy, SimpleNamespace(L=L, M=2 * L), s)(key, obs)) for s in (0.0, 0.5, 1.0)}
     np.testing.assert_allclose(u[0.0], mean, atol=1e-4)
     np.testing.assert_allclose(u[0.5] - mean, 0.5 * (u[1.0] - mean), atol=1e-3)
     assert np.abs(u[1.0] - mean).max() > 0.1                             # the noise is there

@@ -200,8 +200,8 @@ def test_lite2d_tokens_at_paper_size():
 
 
 @pytest.mark.parametrize("name,L", [(n, L) for n in sorted(pol.POLICIES) for L in (48, 240)
-                                    if not (n in ("lite2d_state_std", "lite2d_mixture") and L == 240)])
-def test_policies_run(name, L):    # state_std and mixture change only the head: L=240 as lite2d's
+                                    if not (n in ("lite2d_state_std", "lite2d_mixture", "lite2d_global") and L == 240)])
+def test_policies_run(name, L):    # these change only the head: L=240 as lite2d's
     model = policy(name, L)
     rng = np.random.default_rng(8)
     maps, o = random_maps(rng, L, batch=3), jnp.asarray([0, 35, 71], jnp.int32)

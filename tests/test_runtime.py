@@ -73,7 +73,7 @@ def test_a_learned_policy_replays_to_the_same_decisions(sim):
     mfw, b, scene = sim
     policy, _ = load_bundle(os.path.join(ROOT, "lite_jax", "bundles", "lite2d"))
     from lite_jax.rollout import policy_goals
-    rec = record_episode(mfw, b, scene, policy_goals(policy, WORLD.L), jax.random.key(2),
+    rec = record_episode(mfw, b, scene, policy_goals(policy, WORLD), jax.random.key(2),
                          max_frames=160, seed=7)
     ex = Explorer(WORLD, policy=policy, stairs="ground_truth", origin=rec["origin"], seed=7,
                   max_frames=int(rec["budget"]))

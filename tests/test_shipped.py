@@ -35,7 +35,7 @@ def test_shipped_lite2d_beats_random_goals_on_test_floors():
     ev = jax.jit(lambda choose, k: run_episodes(world, params, choose, k, ids)[0]["coverage_ratio"],
                  static_argnums=0)
     key = jax.random.PRNGKey(0)
-    cr_policy = np.asarray(ev(policy_goals(policy, world.config.L), key))
+    cr_policy = np.asarray(ev(policy_goals(policy, world.config), key))
     cr_random = np.asarray(ev(random_goals(world.config.L), key))
     # 32 test floors: 0.884 vs 0.787 (RESULTS.md); the first 6 alone are too easy to separate them
     assert cr_policy.mean() > cr_random.mean() + 0.02, (cr_policy, cr_random)

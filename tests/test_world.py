@@ -11,6 +11,7 @@ from envs import frontier, planner, reference
 from envs.reference import NumpyWorld
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
+from lite_jax.policies import goal_action, make_policy
 from tests.helpers import box_floor
 
 CFG = WorldConfig(L=48, M=96, range_m=2.5, episode_frames=200, n_rays=48)
@@ -105,7 +106,7 @@ def test_jax_world_matches_numpy_world(seed, bank):
     rng = np.random.default_rng(seed)
     ties = 0
     for t in range(3):
-        a = rng.uniform(0, CFG.L, 2).astype(np.float32)
+        a = rng.uniform(-CFG.L, 2 * CFG.L, 2).astype(np.float32)   # in, beyond the window, the map
         goal = world.goal_from_action(s, jnp.asarray(a))
         s = dataclasses.replace(s, goal=goal, window=world.local_top_left(s.pose),
                                 bumped=jnp.zeros_like(s.bumped))
@@ -129,6 +130,35 @@ def test_jax_world_matches_numpy_world(seed, bank):
             np.testing.assert_allclose(np.asarray(s.field), ref["field"], rtol=1e-4, atol=1e-2)
     assert ties <= 2
     assert float(s.path_length) > 0.5     # the agent really travelled
+
+
+def test_goals_reach_past_the_local_map_only_within_the_global_map(bank):
+    """A local goal is the paper's (the window's top-left + (y, x)); an action past the window
+    (a global-goal policy's) stays, clipped to the global map; lite2d_global's goal is the point
+    sigmoid(u) M of the global map wherever the agent stands."""
+    world = World(CFG)
+    _, s = world.reset(jax.random.PRNGKey(2), bank)
+    to_goal = jax.jit(jax.vmap(world.goal_from_action, (None, 0)))
+    a = np.random.default_rng(0).uniform(0, CFG.L, (50, 2)).astype(np.float32)
+    tl = np.asarray(world.local_top_left(s.pose), np.float32)
+    np.testing.assert_array_equal(to_goal(s, jnp.asarray(a)), tl + a[:, ::-1])
+    corner = dataclasses.replace(s, pose=jnp.array([5.0, 70.5, 0.0]))   # window = (-19, 46)
+    g = np.asarray(to_goal(corner, jnp.array([[0.0, 0.0], [-5.0, -5.0], [100.0, 300.0], [-60.0, 0.0]])))
+    np.testing.assert_allclose(g, [[-19, 46], [-19, 41], [96 - 1e-3, 96 - 1e-3], [-19, 0]], atol=1e-4)
+
+    glob, local = (make_policy(n, jax.random.key(0), CFG.L) for n in ("lite2d_global", "lite2d"))
+    u = jnp.asarray(np.random.default_rng(1).normal(size=(20, 2)), jnp.float32)
+    goals = {}
+    for name, state in (("here", s), ("corner", corner)):
+        window = world.observe(state).window
+        for p in (glob, local):
+            goals[name, p.global_goal] = np.asarray(to_goal(state, goal_action(p, u, window, CFG)))
+    want = np.asarray(jax.nn.sigmoid(u) * CFG.M)[:, ::-1]
+    np.testing.assert_allclose(goals["here", True], want, atol=1e-3)
+    np.testing.assert_allclose(goals["corner", True], want, atol=1e-3)
+    shift = np.asarray(world.local_top_left(corner.pose) - world.local_top_left(s.pose), np.float32)
+    np.testing.assert_allclose(goals["corner", False] - goals["here", False],
+                               np.broadcast_to(shift, (20, 2)), atol=1e-3)
 
 
 def test_render_png(rollout, bank, tmp_path):
