@@ -43,10 +43,9 @@ from envs.maps import load_map_folder
 from envs.multifloor import SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
-from lite_jax import checkpoint, report
-from lite_jax.bundle import BundleError, load_bundle
+from lite_jax import report
+from lite_jax.bundle import BundleError, load_any
 from lite_jax.explorers import BASELINES
-from lite_jax.policies import POLICIES, make_policy
 from lite_jax.rollout import learned_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
@@ -84,30 +83,12 @@ SHIPPED = Path(__file__).resolve().parent / "lite_jax" / "bundles"   # trained w
 
 
 def load_policy(path):
-    """(name, policy, world config, training preset) of a bundle directory or a train.py
-    policy.npz."""
-    if not os.path.exists(path):
-        fail(f"checkpoint {path} does not exist")
-    if os.path.isdir(path) and not os.path.exists(os.path.join(path, "bundle.json")) \
-            and os.path.exists(os.path.join(path, "policy.npz")):
-        path = os.path.join(path, "policy.npz")   # a run directory of train.py
-    if os.path.isdir(path) or path.endswith("bundle.json"):
-        try:
-            policy, spec = load_bundle(path)
-        except BundleError as e:
-            fail(e)
-        cfg = WorldConfig(**spec["world"])
-        return spec["policy"], policy, cfg, spec.get("training", {}).get("preset") or "hm3d"
-    meta = checkpoint.load_meta(path)
-    name = meta.get("policy")
-    if name not in POLICIES:
-        fail(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
-    cfg = WorldConfig(**meta["config"]["world"])
+    """bundle.load_policy, its errors as eval.py's."""
     try:
-        policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), cfg.L))
-    except ValueError as e:
+        name, policy, world, preset = load_any(path)
+    except (BundleError, ValueError) as e:
         fail(e)
-    return name, policy, cfg, meta["config"]["train"]["preset"]
+    return name, policy, WorldConfig(**world), preset
 
 
 def load_checkpoints(paths):

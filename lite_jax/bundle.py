@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.world import ORIENTATION_BINS
+from lite_jax import checkpoint
 from lite_jax.checkpoint import atomic_write
 from lite_jax.nn import param_count
 from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
@@ -295,3 +296,24 @@ def load_bundle(path):
     _check_tensors(arrays, like, weights, f"policy {name!r} at L={L}")
     leaves = [jnp.asarray(arrays[k]) for k in _flat(like)]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), spec
+
+
+def load_any(path):
+    """(policy name, policy, world config fields, training preset) of a bundle directory (or its
+    bundle.json), a train.py run directory or its policy.npz. Raises BundleError (a bundle) or
+    ValueError (a checkpoint) naming the file."""
+    if not os.path.exists(path):
+        raise BundleError(f"checkpoint {path} does not exist")
+    if os.path.isdir(path) and not os.path.exists(os.path.join(path, BUNDLE_JSON)) \
+            and os.path.exists(os.path.join(path, "policy.npz")):
+        path = os.path.join(path, "policy.npz")   # a run directory of train.py
+    if os.path.isdir(path) or path.endswith(BUNDLE_JSON):
+        policy, spec = load_bundle(path)
+        return spec["policy"], policy, spec["world"], spec.get("training", {}).get("preset") or "hm3d"
+    meta = checkpoint.load_meta(path)
+    name = meta.get("policy")
+    if name not in POLICIES:
+        raise ValueError(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+    world = meta["config"]["world"]
+    policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), int(world["L"])))
+    return name, policy, world, meta["config"]["train"]["preset"]

@@ -49,11 +49,12 @@ def stalled(coverage_area, decisions, last=10, gain_m2=0.5):
 
 
 def main(argv=None):
-    from lite_jax.bundle import load_bundle
+    from lite_jax.bundle import load_any
     from lite_jax.explorers import BASELINES
     from lite_jax.rollout import learned_goals, record_episodes
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", action="append", default=[], help="a bundle directory (repeatable)")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="a bundle or train.py run directory (repeatable)")
     p.add_argument("--methods", default="nearest_frontier", help="comma-separated baselines")
     p.add_argument("--split", default="val", choices=("train", "val", "test"))
     p.add_argument("--floors", type=int, default=32)
@@ -61,8 +62,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     explorers, cfg = [], WorldConfig(L=240, M=480)
     for path in a.checkpoint:
-        policy, spec = load_bundle(path)
-        cfg = WorldConfig(**spec["world"])
+        _, policy, world, _ = load_any(path)
+        cfg = WorldConfig(**world)
         explorers.append((path, lambda w, policy=policy: learned_goals(policy, w)))
     world = World(cfg)
     for m in filter(None, a.methods.split(",")):

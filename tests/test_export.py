@@ -12,7 +12,7 @@ import pytest
 from envs.pytree import pytree_dataclass
 from envs.world import WorldConfig
 from lite_jax import checkpoint
-from lite_jax.bundle import (BUNDLE_JSON, WEIGHTS, BundleError, load_bundle, read_safetensors,
+from lite_jax.bundle import (BUNDLE_JSON, WEIGHTS, BundleError, load_any, load_bundle, read_safetensors,
                              safetensors_bytes, save_bundle)
 from lite_jax.export import RULES, TOLERANCE, main, onnx_max_abs_diff, primitives, to_onnx
 from lite_jax.policies import POLICIES, make_policy
@@ -66,6 +66,27 @@ def test_bundle_round_trips_exactly(tmp_path, name):
     _same(policy, back)
     assert spec["policy"] == name and spec["observation"]["L"] == L
     assert len(spec["observation"]["channels"]) == 8 and spec["training"]["frames"] == 1536
+
+
+def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
+    """The same policy from its bundle, a train.py run directory and its policy.npz (eval.py and
+    lite_jax.leftovers take all three); a missing path and an unknown policy name are named."""
+    policy, meta = make_policy("lite2d_global", jax.random.key(4), L), _meta("lite2d_global")
+    meta["config"]["train"] = {"preset": "small"}
+    action = save_bundle(policy, "lite2d_global", meta, str(tmp_path / "bundle"))["action"]
+    assert "in the global M x M map = sigmoid(u) * M" in action["convention"]
+    assert action["global_goal"] == "(row, col) = (y, x)"
+    os.makedirs(tmp_path / "run")
+    checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, meta)
+    for path in ("bundle", "bundle/bundle.json", "run", "run/policy.npz"):
+        name, back, world, _ = load_any(str(tmp_path / path))
+        assert name == "lite2d_global" and back.global_goal and world["M"] == 2 * L
+        _same(policy, back)
+    with pytest.raises(BundleError, match="nothing.*does not exist"):
+        load_any(str(tmp_path / "nothing"))
+    checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, dict(meta, policy="lite3d"))
+    with pytest.raises(ValueError, match="policy.npz.json: unknown policy 'lite3d'"):
+        load_any(str(tmp_path / "run"))
 
 
 def test_hand_written_safetensors_equals_the_package(lite2d_bundle, tmp_path):
