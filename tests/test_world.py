@@ -150,7 +150,7 @@ def test_goals_reach_past_the_local_map_only_within_the_global_map(bank):
     u = jnp.asarray(np.random.default_rng(1).normal(size=(20, 2)), jnp.float32)
     goals = {}
     for name, state in (("here", s), ("corner", corner)):
-        window = world.observe(state).window
+        window = jax.jit(world.observe)(state).window
         for p in (glob, local):
             goals[name, p.global_goal] = np.asarray(to_goal(state, goal_action(p, u, window, CFG)))
     want = np.asarray(jax.nn.sigmoid(u) * CFG.M)[:, ::-1]
