@@ -83,7 +83,7 @@ SHIPPED = Path(__file__).resolve().parent / "lite_jax" / "bundles"   # trained w
 
 
 def load_policy(path):
-    """bundle.load_policy, its errors as eval.py's."""
+    """bundle.load_any, its errors as eval.py's (a message and exit)."""
     try:
         name, policy, world, preset = load_any(path)
     except (BundleError, ValueError) as e:

@@ -28,7 +28,6 @@ import numpy as np
 
 from envs.world import ORIENTATION_BINS
 from lite_jax import checkpoint
-from lite_jax.checkpoint import atomic_write
 from lite_jax.nn import param_count
 from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
 
@@ -239,11 +238,11 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
     os.makedirs(out_dir, exist_ok=True)
     weights = os.path.join(out_dir, WEIGHTS)
     blob = safetensors_bytes(arrays, {"format": FORMAT, "policy": name})
-    atomic_write(weights, lambda f: f.write(blob))
+    checkpoint.atomic_write(weights, lambda f: f.write(blob))
     spec["weights"] = {"file": WEIGHTS, "sha256": _sha256(weights)}
     onnx_path = os.path.join(out_dir, ONNX)
     if onnx is not None:
-        atomic_write(onnx_path, lambda f: f.write(onnx))
+        checkpoint.atomic_write(onnx_path, lambda f: f.write(onnx))
         spec["onnx"] = {"file": ONNX, "sha256": _sha256(onnx_path), "batch": "B, dynamic",
                         "inputs": {"maps": f"uint8 [B, {N_CHANNELS}, L, L]", "orientation": "int32 [B]"},
                         "outputs": {k: v.replace("[", "[B, ").replace(", ]", "]")
@@ -251,7 +250,7 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
     elif os.path.exists(onnx_path):
         os.remove(onnx_path)          # a stale graph of an earlier export
     text = json.dumps(spec, indent=2).encode()
-    atomic_write(os.path.join(out_dir, BUNDLE_JSON), lambda f: f.write(text))
+    checkpoint.atomic_write(os.path.join(out_dir, BUNDLE_JSON), lambda f: f.write(text))
     return spec
 
 
