@@ -45,7 +45,7 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
-from lite_jax.explorers import BASELINES
+from lite_jax.explorers import BASELINES, TABLE_METHODS
 from lite_jax.rollout import learned_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
@@ -341,8 +341,9 @@ def main(argv=None):
                     help="a bundle directory (python -m lite_jax.export), a train.py run directory "
                     "or its policy.npz (repeatable: one row each; default: the shipped LITE-2D and "
                     "ANS Global bundles, if --methods is not given either)")
-    ap.add_argument("--methods", default=",".join(BASELINES),
-                    help=f"comma-separated baselines: {', '.join(BASELINES)} (checkpoints add theirs)")
+    ap.add_argument("--methods", default=",".join(TABLE_METHODS),
+                    help=f"comma-separated baselines: {', '.join(BASELINES)} (default: %(default)s; "
+                    "checkpoints add theirs)")
     ap.add_argument("--datasets", help=f"comma-separated: {', '.join(PRESETS)} (procedural) or map "
                     "folders (default: small, or the checkpoint's training preset)")
     ap.add_argument("--preset", help="a single procedural data set (as --datasets)")
@@ -396,7 +397,7 @@ def main(argv=None):
         fail(f"--seeds {a.seeds!r}: expected comma-separated integers")
     over = world_overrides(a.set)
     if a.checkpoint is None:   # the shipped policies join the default sweep
-        a.checkpoint = [] if a.methods != ",".join(BASELINES) else \
+        a.checkpoint = [] if a.methods != ",".join(TABLE_METHODS) else \
             [str(SHIPPED / n) for n in ("lite2d", "ans_global") if (SHIPPED / n / "bundle.json").exists()]
     checkpoints = load_checkpoints(a.checkpoint)
     if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:

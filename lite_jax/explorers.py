@@ -215,10 +215,23 @@ def _random(world):
     return random_goals(world.config.L)
 
 
+def random_global(world):
+    """Uniform random goals anywhere in the global M x M map, written in the local frame (beyond
+    the local map where they fall outside it): the untrained control of ``lite2d_global``."""
+    M = world.config.M
+
+    def choose(key, obs):
+        g = jax.random.uniform(key, (obs.orientation.shape[0], 2), minval=0, maxval=M)
+        return g - obs.window[:, ::-1].astype(jnp.float32)
+    return choose
+
+
 # name: (label in the tables, explorer of a World) -- eval.py's methods, the runtime's explorers
 BASELINES = {
     "random": ("Random goals", _random),
     "nearest_frontier": ("Nearest Frontier", nearest_frontier),
     "utility_frontier": ("Utility Frontier", utility_frontier),
     "rh_nbv": ("RH-NBV", rh_nbv),
+    "random_global": ("Random global goals", random_global),
 }
+TABLE_METHODS = ("random", "nearest_frontier", "utility_frontier", "rh_nbv")   # eval.py's default

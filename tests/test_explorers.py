@@ -96,3 +96,27 @@ def test_frontier_snap_matches_numpy():
         assert f[r, c], (b, got[b])                 # on a frontier region
         assert np.hypot(c + 0.5 - goals[b, 0], r + 0.5 - goals[b, 1]) <= d.min() + 1e-4
     assert (got != goals).any(axis=1)[:-1].all()     # every map with a frontier moved its goal
+
+
+def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
+    """random_global: uniform goals in the global M x M map (the untrained control of lite2d_global),
+    written in the local frame, so local goal + window (col, row) is the same global point for
+    every window; the world drives to it through the window (goal_from_action clips it)."""
+    from types import SimpleNamespace
+    from lite_jax.explorers import random_global
+    world = World(WorldConfig(L=60, M=240))
+    B, key = 4000, jax.random.PRNGKey(3)
+    choose = random_global(world)
+    g = {}
+    for tl in ((0, 0), (150, 30), (-30, 200)):
+        window = jnp.tile(jnp.array(tl, jnp.int32), (B, 1))
+        obs = SimpleNamespace(orientation=jnp.zeros(B, jnp.int32), window=window)
+        local = np.asarray(choose(key, obs))
+        g[tl] = local + np.array(tl[::-1], np.float32)          # back to global (x, y)
+        assert np.mean((local < 0) | (local >= 60)) > 0.5       # most lie beyond the 60-cell window
+    np.testing.assert_allclose(g[(150, 30)], g[(0, 0)], atol=1e-3)
+    np.testing.assert_allclose(g[(-30, 200)], g[(0, 0)], atol=1e-3)
+    gg = g[(0, 0)]
+    assert gg.min() >= 0 and gg.max() < 240
+    hist = np.histogram2d(gg[:, 0], gg[:, 1], bins=4, range=[[0, 240], [0, 240]])[0]
+    assert hist.min() > 0.7 * B / 16, hist                     # uniform over the whole map
