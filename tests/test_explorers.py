@@ -101,7 +101,7 @@ def test_frontier_snap_matches_numpy():
 def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
     """random_global: uniform goals in the global M x M map (the untrained control of lite2d_global),
     written in the local frame, so local goal + window (col, row) is the same global point for
-    every window; the world drives to it through the window (goal_from_action clips it)."""
+    every window."""
     from types import SimpleNamespace
     from lite_jax.explorers import random_global
     world = World(WorldConfig(L=60, M=240))
