@@ -44,7 +44,7 @@ class TrainState:
 
 def init_train_state(world, policy, optimiser, env_params, cfg, key):
     k_env, key = jax.random.split(key)
-    obs, env_state = jax.vmap(world.reset, (0, None))(jax.random.split(k_env, cfg.num_envs), env_params)
+    obs, env_state = jax.jit(jax.vmap(world.reset, (0, None)))(jax.random.split(k_env, cfg.num_envs), env_params)
     return TrainState(policy, optimiser.init(policy), env_state, obs, key, jnp.int32(0))
 
 
