@@ -152,7 +152,7 @@ def load_dataset(name, a, checkpoints):
 
 
 class Progress:
-    """A plain-text progress bar on stderr: ``[#####-----] 12/40 method dataset seed  ep/s``."""
+    """A plain-text progress bar on stderr: ``[#####-----] 12/40 method dataset seed: CR  ep/s``."""
 
     def __init__(self, total, width=20):
         self.total, self.done, self.width = total, 0, width
@@ -205,7 +205,8 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None):
                 seconds += time.perf_counter() - t0
                 per_seed.append(cur)
                 bar.done += 1
-                bar.show(f"{label} {ds.name} seed {seed}  {F * (i + 1) / seconds:.2f} ep/s")
+                bar.show(f"{label} {ds.name} seed {seed}: CR {cur['coverage_ratio'][-1].mean():.3f}  "
+                         f"{F * (i + 1) / seconds:.2f} ep/s")
                 if i == 0:
                     ends = cur["frames"][-1] // c.frames_per_goal
                     cells = np.asarray(ds.params.floors.cells)
