@@ -1,4 +1,4 @@
-"""Real floor plans -> Floor: ROS map_server maps (YAML + PGM/PNG) and DungeonMaps PNGs.
+"""Real floor plans -> Floor: ROS map_server maps (YAML + PGM, PNG, BMP, JPEG or TIFF) and DungeonMaps PNGs.
 
 Both loaders turn their image into one label array (FREE / OCC / UNKNOWN per source pixel, rows
 growing with world y), resample it to the project's cell size with ``resample`` and hand it to
@@ -19,7 +19,8 @@ FREE, OCC, UNKNOWN = 0, 1, 2
 ROS_MODES = ("trinary", "scale", "raw")
 ROS_REQUIRED = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 MAP_EXTENSIONS = (".yaml", ".yml", ".png")
-IMAGE_EXTENSIONS = (".pgm", ".png")
+RASTER_EXTENSIONS = (".png", ".bmp", ".jpg", ".jpeg", ".tif", ".tiff")
+IMAGE_EXTENSIONS = (".pgm",) + RASTER_EXTENSIONS
 
 # DungeonMaps colours (RGB) and tolerances
 MARKER_RGB = (255, 216, 0)
@@ -91,35 +92,41 @@ def read_pgm(path):
     return vals.reshape(h, w).astype(np.float64) * (255.0 / maxval)
 
 
-def read_png(path):
-    """A PNG as (colour float [H, W, C] 0..255, RGB order, C = 1 or 3; transparent bool [H, W])."""
-    with open(path, "rb") as f:
-        sig = f.read(8)
-    if sig != b"\x89PNG\r\n\x1a\n":
-        raise FloorError(f"{path}: not a PNG file: signature {sig!r}; "
-                         f"expected b'\\x89PNG\\r\\n\\x1a\\n'")
-    # cv2 (libpng) returns None for any decode error, truncated data or a missing IEND chunk,
+def read_raster(path):
+    """A PNG, BMP, JPEG or TIFF (decoded by cv2) as (colour float [H, W, C] 0..255, RGB order,
+    C = 1 or 3; opacity float [H, W] 0..255, 255 opaque, None for an image without alpha)."""
+    path = Path(path)
+    if path.suffix.lower() == ".png":
+        with open(path, "rb") as f:
+            sig = f.read(8)
+        if sig != b"\x89PNG\r\n\x1a\n":
+            raise FloorError(f"{path}: not a PNG file: signature {sig!r}; "
+                             f"expected b'\\x89PNG\\r\\n\\x1a\\n'")
+    # cv2 returns None for any decode error, truncated data or (libpng) a missing IEND chunk,
     # never a partial image (checked by tests/test_maps.py).
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise FloorError(f"{path}: corrupt or truncated PNG (libpng could not decode it)")
-    scale = 255.0 / (65535.0 if img.dtype == np.uint16 else 255.0)
-    img = img.astype(np.float64) * scale
+        raise FloorError(f"{path}: corrupt or truncated {path.suffix.lstrip('.').upper()} image "
+                         "(cv2 could not decode it)")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise FloorError(f"{path}: {img.dtype} pixels; expected 8- or 16-bit integer samples")
+    img = img.astype(np.float64) * (255.0 / np.iinfo(img.dtype).max)
     if img.ndim == 2:
-        return img[..., None], np.zeros(img.shape, bool)
-    transparent = img[..., 3] == 0 if img.shape[2] == 4 else np.zeros(img.shape[:2], bool)
-    return img[..., 2::-1], transparent          # BGR(A) -> RGB
+        return img[..., None], None
+    if img.shape[2] not in (1, 2, 3, 4):
+        raise FloorError(f"{path}: {img.shape[2]} channels; expected grey, grey + alpha, RGB or RGBA")
+    opacity = img[..., -1] if img.shape[2] in (2, 4) else None
+    return (img[..., :1] if img.shape[2] < 3 else img[..., 2::-1]), opacity   # BGR(A) -> RGB
 
 
 def read_image(path):
-    """(colour, transparent) of a .pgm or .png file; see read_pgm / read_png."""
+    """(colour, opacity) of a .pgm (read_pgm; no alpha) or a raster image (read_raster)."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".pgm":
-        grey = read_pgm(path)
-        return grey[..., None], np.zeros(grey.shape, bool)
-    if ext == ".png":
-        return read_png(path)
+        return read_pgm(path)[..., None], None
+    if ext in RASTER_EXTENSIONS:
+        return read_raster(path)
     raise FloorError(f"{path}: unsupported image format '{ext}'; expected one of "
                      f"{', '.join(IMAGE_EXTENSIONS)}")
 
@@ -250,21 +257,27 @@ def read_ros_yaml(yaml_path):
                 negate=bool(negate), occupied_thresh=occ, free_thresh=free, mode=mode)
 
 
-def ros_labels(colour, transparent, *, negate, occupied_thresh, free_thresh, mode):
-    """map_server value interpretation -> FREE/OCC/UNKNOWN labels (image orientation).
+def ros_labels(colour, opacity, *, negate, occupied_thresh, free_thresh, mode):
+    """map_server value interpretation -> FREE/OCC/UNKNOWN labels (image orientation), as ROS 1's
+    map_server and Nav2's map_io compute it.
 
-    x = mean of the colour channels. trinary/scale: p = (255 - x)/255 (x/255 if negate);
-    fully transparent pixels are unknown. raw: v = x (255 - x if negate, as map_server does) is
-    an occupancy percent, p = v/100; v > 100 (255 is -1) is unknown. Then p > occupied_thresh is
-    occupied, p < free_thresh free, anything else unknown (scale's graded values included).
+    x = mean of the colour channels; trinary averages the opacity in as one more channel (both
+    implementations do, "to preserve existing behavior"); opacity is None without alpha.
+    trinary/scale: p = (255 - x)/255 (x/255 if negate); in scale any pixel not fully opaque is
+    unknown. raw: v = x (255 - x if negate, as ROS 1 does; alpha ignored) is an occupancy
+    percent, p = v/100; v > 100 (255 is -1) is unknown. Then p > occupied_thresh is occupied,
+    p < free_thresh free, anything else unknown (scale's graded values included).
     """
     x = colour.mean(axis=-1)
+    if mode == "trinary" and opacity is not None:
+        x = (colour.sum(axis=-1) + opacity) / (colour.shape[-1] + 1)
     if mode == "raw":
         v = np.rint(255.0 - x if negate else x)
         p = np.where(v <= 100, v / 100.0, np.nan)
     else:
         p = x / 255.0 if negate else (255.0 - x) / 255.0
-        p = np.where(transparent, np.nan, p)
+        if mode == "scale" and opacity is not None:
+            p = np.where(opacity < 255.0, np.nan, p)
     labels = np.where(p > occupied_thresh, OCC, np.where(p < free_thresh, FREE, UNKNOWN))
     return labels.astype(np.uint8)
 
@@ -280,12 +293,12 @@ def load_ros_map(yaml_path, *, M=480, resolution=CELL_SIZE, agent_radius=AGENT_R
     if not meta["image"].is_file():
         raise FloorError(f"{yaml_path}: image file {meta['image']} (field 'image') not found")
     try:
-        colour, transparent = read_image(meta["image"])
+        colour, opacity = read_image(meta["image"])
     except OSError as e:
         raise FloorError(f"{yaml_path}: image {meta['image']}: cannot read: {e}") from None
     except FloorError as e:
         raise FloorError(f"{yaml_path}: image {e}") from None
-    labels = ros_labels(colour, transparent, negate=meta["negate"], mode=meta["mode"],
+    labels = ros_labels(colour, opacity, negate=meta["negate"], mode=meta["mode"],
                         occupied_thresh=meta["occupied_thresh"], free_thresh=meta["free_thresh"])
     return floor_from_labels(labels[::-1], meta["resolution"], start, M=M, resolution=resolution,
                              origin=meta["origin"], agent_radius=agent_radius, rng=rng,
@@ -326,7 +339,8 @@ def load_dungeon_png(png_path, *, M=480, source_resolution=0.025, resolution=CEL
     path = Path(png_path)
     if not path.is_file():
         raise FloorError(f"{path}: DungeonMaps PNG file not found")
-    colour, transparent = read_png(path)
+    colour, opacity = read_raster(path)
+    transparent = np.zeros(colour.shape[:2], bool) if opacity is None else opacity == 0
     labels, marker = dungeon_labels(colour, transparent, str(path))
     if isinstance(start, str):
         if start != "marker":

@@ -9,7 +9,7 @@ import pytest
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
                         explorable_area_m2)
 from envs.maps import (FREE, OCC, UNKNOWN, load_dungeon_png, load_map, load_map_folder,
-                       load_ros_map, read_png, resample, resampled_shape, source_to_cell)
+                       load_ros_map, read_raster, resample, resampled_shape, source_to_cell)
 
 DUNGEON = Path(__file__).resolve().parents[2] / "shared/data/dungeon/train"
 
@@ -174,8 +174,9 @@ BROKEN = {
     "PNG bit flip": _png_case(_flip, ["corrupt or truncated"]),
     "PNG header only": _png_case(lambda b: b[:20], ["corrupt or truncated"]),
     "not a PNG": _png_case(lambda b: b"GIF89a" + b[6:], ["not a PNG", "signature"]),
-    "unsupported image": _yaml_case(["map.jpg", "unsupported image format", ".pgm"],
-                                    image="map.jpg"),
+    "unsupported image": _yaml_case(["map.svg", "unsupported image format", ".pgm", ".bmp"],
+                                    image="map.svg"),
+    "truncated JPEG": _yaml_case(["map.jpg", "corrupt or truncated JPG"], image="map.jpg"),
     "dungeon without marker": _dungeon_no_marker,
     "dungeon unknown colour": _dungeon_bad_colour,
     "dungeon truncated": _dungeon_truncated,
@@ -186,6 +187,8 @@ BROKEN = {
 @pytest.mark.parametrize("case", BROKEN)
 def test_broken_file_raises_precise_error(tmp_path, case):
     if case == "unsupported image":
+        (tmp_path / "map.svg").write_bytes(b"<svg/>")
+    if case == "truncated JPEG":
         (tmp_path / "map.jpg").write_bytes(b"\xff\xd8\xff")
     path, words = BROKEN[case](tmp_path)
     with pytest.raises(FloorError) as err:
@@ -212,13 +215,13 @@ def test_start_outside_image(tmp_path):
 
 @pytest.mark.parametrize("cut", [0, 8, 33, 100, -12, -1])
 def test_cv2_never_returns_partial_png(tmp_path, cut):
-    """cv2.imread (libpng) returns None for truncated data, read_png turns that into FloorError."""
+    """cv2.imread (libpng) returns None for truncated data, read_raster turns that into FloorError."""
     data = png_bytes(room(64, 64))
     data = data[:cut] if cut else b""
     (tmp_path / "x.png").write_bytes(data)
     assert cv2.imread(str(tmp_path / "x.png"), cv2.IMREAD_UNCHANGED) is None
     with pytest.raises(FloorError, match="x.png"):
-        read_png(tmp_path / "x.png")
+        read_raster(tmp_path / "x.png")
 
 
 # ----------------------------------------------------------------------------- value interpretation
@@ -281,9 +284,11 @@ def write_image(tmp_path, img, fmt):
         return write_png(tmp_path / "map.png", img).name
     if fmt == "PNG-BGR":
         return write_png(tmp_path / "map.png", np.repeat(img[..., None], 3, axis=2)).name
+    if fmt in ("BMP", "TIFF"):                # other formats map_server reads (lossless ones)
+        return write_png(tmp_path / f"map.{fmt.lower()}", np.repeat(img[..., None], 3, axis=2)).name
 
 
-@pytest.mark.parametrize("fmt", ["P5", "P2", "P5-16bit", "PNG", "PNG-BGR"])
+@pytest.mark.parametrize("fmt", ["P5", "P2", "P5-16bit", "PNG", "PNG-BGR", "BMP", "TIFF"])
 @pytest.mark.parametrize("negate", [0, 1])
 def test_trinary_values(tmp_path, fmt, negate):
     img = trinary_image()
@@ -300,16 +305,31 @@ def test_raw_values(tmp_path, negate):
     check_pixels(load_ros_map(y, M=64))
 
 
-def test_alpha_transparent_is_unknown(tmp_path):
+def test_alpha_follows_map_server(tmp_path):
+    """ROS 1 map_server and Nav2 map_io: trinary averages the opacity in as a fourth channel,
+    scale makes any pixel not fully opaque unknown, raw ignores alpha."""
     img = np.repeat(trinary_image()[..., None], 4, axis=2)
     img[..., 3] = 255
-    img[5, 5, 3] = 0                                   # white but transparent
+    img[5, 5, 3] = 0                          # white, transparent: mean (3 * 254 + 0) / 4 -> p 0.25
+    img[6, 6, :3], img[6, 6, 3] = 0, 0        # black, transparent: p 1
+    img[7, 7, 3] = 254                        # white, almost opaque: p 0.004
     write_png(tmp_path / "map.png", img)
-    for mode in ("trinary", "scale"):
+    expect = {"trinary": (OUTSIDE, OCCUPIED, EXPLORABLE), "scale": (OUTSIDE, OUTSIDE, OUTSIDE)}
+    for mode, flags in expect.items():
         y = write_yaml(tmp_path / "map.yaml", image="map.png", mode=mode, origin=list(ORIGIN))
         floor = load_ros_map(y, M=64)
-        check_pixels(floor)
-        assert flag_at_pixel(floor, 5, 5) & OUTSIDE
+        if mode == "scale":
+            check_pixels(floor)
+        else:   # opaque alpha lifts dark grey 40 to (3 * 40 + 255) / 4: p 0.63, below occupied_thresh
+            assert flag_at_pixel(floor, 18, 21) & OUTSIDE
+            assert flag_at_pixel(floor, 1, 3) & OCCUPIED and flag_at_pixel(floor, 10, 12) & EXPLORABLE
+        for k, flag in enumerate(flags):
+            assert flag_at_pixel(floor, 5 + k, 5 + k) & flag, (mode, k)
+    raw = np.repeat(raw_image()[..., None], 4, axis=2)
+    raw[..., 3] = 0                           # all transparent: raw reads the colour alone
+    write_png(tmp_path / "raw.png", raw)
+    y = write_yaml(tmp_path / "map.yaml", image="raw.png", mode="raw", origin=list(ORIGIN))
+    check_pixels(load_ros_map(y, M=64))
 
 
 def test_absolute_image_path_and_start(tmp_path):
