@@ -261,8 +261,8 @@ def ros_labels(colour, opacity, *, negate, occupied_thresh, free_thresh, mode):
     """map_server value interpretation -> FREE/OCC/UNKNOWN labels (image orientation), as ROS 1's
     map_server and Nav2's map_io compute it.
 
-    x = mean of the colour channels; trinary averages the opacity in as one more channel (both
-    implementations do, "to preserve existing behavior"); opacity is None without alpha.
+    x = mean of the colour channels; trinary averages the opacity in as a fourth channel beside
+    R, G, B (both implementations do, "to preserve existing behavior"); opacity is None without alpha.
     trinary/scale: p = (255 - x)/255 (x/255 if negate); in scale any pixel not fully opaque is
     unknown. raw: v = x (255 - x if negate, as ROS 1 does; alpha ignored) is an occupancy
     percent, p = v/100; v > 100 (255 is -1) is unknown. Then p > occupied_thresh is occupied,
@@ -270,7 +270,7 @@ def ros_labels(colour, opacity, *, negate, occupied_thresh, free_thresh, mode):
     """
     x = colour.mean(axis=-1)
     if mode == "trinary" and opacity is not None:
-        x = (colour.sum(axis=-1) + opacity) / (colour.shape[-1] + 1)
+        x = (3.0 * x + opacity) / 4.0          # grey counts as R = G = B
     if mode == "raw":
         v = np.rint(255.0 - x if negate else x)
         p = np.where(v <= 100, v / 100.0, np.nan)
