@@ -248,10 +248,11 @@ def read_ros_yaml(yaml_path):
     if not 0.0 <= free < occ <= 1.0:
         raise FloorError(f"{path}: thresholds free_thresh={free}, occupied_thresh={occ}; "
                          f"expected 0 <= free_thresh < occupied_thresh <= 1")
-    mode = doc.get("mode", "trinary")
+    given = doc.get("mode", "trinary")
+    mode = given.lower() if isinstance(given, str) else given     # Nav2 reads it case-insensitively
     if mode not in ROS_MODES:
-        raise FloorError(f"{path}: field 'mode' is {mode!r}; "
-                         f"expected one of {', '.join(ROS_MODES)}")
+        raise FloorError(f"{path}: field 'mode' is {given!r}; "
+                         f"expected one of {', '.join(ROS_MODES)} (any case)")
     image = Path(image) if Path(image).is_absolute() else path.parent / image
     return dict(image=image, resolution=resolution, origin=tuple(float(v) for v in origin),
                 negate=bool(negate), occupied_thresh=occ, free_thresh=free, mode=mode)

@@ -301,7 +301,8 @@ def test_trinary_values(tmp_path, fmt, negate):
 def test_raw_values(tmp_path, negate):
     img = raw_image()
     write_pgm(tmp_path / "map.pgm", 255 - img if negate else img)
-    y = write_yaml(tmp_path / "map.yaml", negate=negate, mode="raw", origin=list(ORIGIN))
+    mode = "Raw" if negate else "raw"                # Nav2 reads the mode in any case
+    y = write_yaml(tmp_path / "map.yaml", negate=negate, mode=mode, origin=list(ORIGIN))
     check_pixels(load_ros_map(y, M=64))
 
 
