@@ -29,7 +29,7 @@ def write_pgm(path, img, maxval=255, plain=False):
     return path
 
 
-def write_png(path, img):
+def write_raster(path, img):
     assert cv2.imwrite(str(path), img)
     return path
 
@@ -119,13 +119,13 @@ def _flip(b):
 
 
 def _dungeon_no_marker(t):
-    return write_png(t / "d.png", dungeon_image(marker=None)), ["d.png", "marker"]
+    return write_raster(t / "d.png", dungeon_image(marker=None)), ["d.png", "marker"]
 
 
 def _dungeon_bad_colour(t):
     img = dungeon_image()
     img[50:53, 30:33, :3] = (255, 0, 0)
-    return write_png(t / "d.png", img), ["d.png", "9 of", "match no"]
+    return write_raster(t / "d.png", img), ["d.png", "9 of", "match no"]
 
 
 def _dungeon_truncated(t):
@@ -281,11 +281,11 @@ def write_image(tmp_path, img, fmt):
     if fmt == "P5-16bit":
         return write_pgm(tmp_path / "map.pgm", img.astype(np.int64) * 257, maxval=65535).name
     if fmt == "PNG":
-        return write_png(tmp_path / "map.png", img).name
+        return write_raster(tmp_path / "map.png", img).name
     if fmt == "PNG-BGR":
-        return write_png(tmp_path / "map.png", np.repeat(img[..., None], 3, axis=2)).name
-    if fmt in ("BMP", "TIFF"):                # other formats map_server reads (lossless ones)
-        return write_png(tmp_path / f"map.{fmt.lower()}", np.repeat(img[..., None], 3, axis=2)).name
+        return write_raster(tmp_path / "map.png", np.repeat(img[..., None], 3, axis=2)).name
+    if fmt in ("BMP", "TIFF"):                # other formats map_server reads (the lossless ones)
+        return write_raster(tmp_path / f"map.{fmt.lower()}", np.repeat(img[..., None], 3, axis=2)).name
 
 
 @pytest.mark.parametrize("fmt", ["P5", "P2", "P5-16bit", "PNG", "PNG-BGR", "BMP", "TIFF"])
@@ -314,7 +314,7 @@ def test_alpha_follows_map_server(tmp_path):
     img[5, 5, 3] = 0                          # white, transparent: mean (3 * 254 + 0) / 4 -> p 0.25
     img[6, 6, :3], img[6, 6, 3] = 0, 0        # black, transparent: p 1
     img[7, 7, 3] = 254                        # white, almost opaque: p 0.004
-    write_png(tmp_path / "map.png", img)
+    write_raster(tmp_path / "map.png", img)
     expect = {"trinary": (OUTSIDE, OCCUPIED, EXPLORABLE), "scale": (OUTSIDE, OUTSIDE, OUTSIDE)}
     for mode, flags in expect.items():
         y = write_yaml(tmp_path / "map.yaml", image="map.png", mode=mode, origin=list(ORIGIN))
@@ -328,7 +328,7 @@ def test_alpha_follows_map_server(tmp_path):
             assert flag_at_pixel(floor, 5 + k, 5 + k) & flag, (mode, k)
     raw = np.repeat(raw_image()[..., None], 4, axis=2)
     raw[..., 3] = 0                           # all transparent: raw reads the colour alone
-    write_png(tmp_path / "raw.png", raw)
+    write_raster(tmp_path / "raw.png", raw)
     y = write_yaml(tmp_path / "map.yaml", image="raw.png", mode="raw", origin=list(ORIGIN))
     check_pixels(load_ros_map(y, M=64))
 
@@ -405,7 +405,7 @@ def test_upsampling_keeps_area(tmp_path, src_res, tol):
 # ----------------------------------------------------------------------------- DungeonMaps
 
 def test_dungeon_synthetic(tmp_path):
-    p = write_png(tmp_path / "d.png", dungeon_image(marker=(60, 80)))
+    p = write_raster(tmp_path / "d.png", dungeon_image(marker=(60, 80)))
     floor = load_dungeon_png(p, M=96)
     o, (r, c) = np.asarray(floor.origin), np.asarray(floor.start)
     centre = o[:2] + (np.array([c, r]) + 0.5) * 0.05
@@ -415,16 +415,16 @@ def test_dungeon_synthetic(tmp_path):
     o, (r, c) = np.asarray(given.origin), np.asarray(given.start)
     centre = o[:2] + (np.array([c, r]) + 0.5) * 0.05
     assert np.allclose(centre, [40.5 * 0.025, (120 - 30 - 0.5) * 0.025], atol=0.025)
-    sampled = load_dungeon_png(write_png(tmp_path / "n.png", dungeon_image(marker=None)), M=96,
+    sampled = load_dungeon_png(write_raster(tmp_path / "n.png", dungeon_image(marker=None)), M=96,
                                start=None, rng=np.random.default_rng(1))
     assert np.asarray(sampled.cells)[tuple(np.asarray(sampled.start))] & NAVIGABLE
 
 
 def test_folder_mixed(tmp_path):
     ros_map(tmp_path, name="b_ros")
-    write_png(tmp_path / "c_ros.png", room())
+    write_raster(tmp_path / "c_ros.png", room())
     write_yaml(tmp_path / "c_ros.yaml", image="c_ros.png")
-    write_png(tmp_path / "a_dungeon.png", dungeon_image())
+    write_raster(tmp_path / "a_dungeon.png", dungeon_image())
     (tmp_path / "readme.txt").write_text("x")
     floors, names = load_map_folder(tmp_path, M=96)
     assert names == ["a_dungeon.png", "b_ros.yaml", "c_ros.yaml"]
