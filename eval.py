@@ -13,11 +13,13 @@ The run folder gets table.md, table.csv, results.json (rows, curves, episodes/s)
 video-*.gif and, for the ablations, table2.md.
 
   python eval.py --multi-floor --buildings 4 --methods random,nearest_frontier   # Table III
+  python eval.py --multi-floor --meshes scans/ --up y      # real buildings (GLB / OBJ / PLY, metres)
 
 --multi-floor runs every method inside the floor-stair topology (envs.multifloor) on procedural
 buildings of the held-out split (--split test: keys envs.multifloor.building_key, disjoint from
-train and val by construction) and writes table3.md / table3.csv / table3.json, map-*.png (each
-floor's final map) and topology-*.png (the final floor-stair graph).
+train and val by construction), or on the building meshes of --meshes, and writes table3.md /
+table3.csv / table3.json, map-*.png (each floor's final map) and topology-*.png (the final
+floor-stair graph).
 """
 import os
 
@@ -40,6 +42,7 @@ from envs.building import stack_buildings
 from envs.depth import CAMERA_PITCH_DEG
 from envs.floor import FloorError, stack_floors
 from envs.maps import load_map_folder
+from envs.mesh_import import MESH_EXTENSIONS, UP_CHOICES, load_building_meshes
 from envs.multifloor import SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
@@ -230,21 +233,36 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     for flag, given in (("--datasets", a.datasets), ("--table2", a.table2), ("--rows", a.rows),
                         ("--devices", a.devices != 1)):
         if given:
-            fail(f"{flag} is not used with --multi-floor (buildings come from --preset and --split)")
-    if a.buildings < 1 or (a.floors_per_building or 1) < 1:
+            fail(f"{flag} is not used with --multi-floor (buildings come from --preset and --split, or --meshes)")
+    for flag, given in (("--preset", a.preset), ("--floors-per-building", a.floors_per_building)):
+        if given and a.meshes:
+            fail(f"{flag} is not used with --meshes (the buildings are the meshes)")
+    if (a.buildings is not None and a.buildings < 1) or (a.floors_per_building or 1) < 1:
         fail("--buildings and --floors-per-building must be at least 1")
     preset = a.preset or "small"
-    base = checkpoints[0].world if checkpoints else MULTI_FLOOR_WORLD if preset == "small" else PAPER_WORLD
+    base = checkpoints[0].world if checkpoints else \
+        MULTI_FLOOR_WORLD if preset == "small" and not a.meshes else PAPER_WORLD
     M = a.map_M or max([PRESETS[preset].default_M] + [c.world.M for c in checkpoints])
+    t0 = time.perf_counter()
+    if a.meshes:   # real buildings on one grid: a multiple of L that holds every footprint and the
+        try:       # checkpoints' training M
+            buildings, names = load_building_meshes(
+                a.meshes, a.up, limit=a.buildings, M=a.map_M, multiple=over.get("L", base.L),
+                min_M=max([0] + [c.world.M for c in checkpoints]),
+                resolution=over.get("cell_size", base.cell_size))
+        except FloorError as e:
+            fail(e)
+        M, source = buildings[0].cells.shape[-1], "meshes " + ", ".join(names[:3]) + (", ..." if names[3:] else "")
     try:
         cfg = dataclasses.replace(base, **over, M=M)
     except ValueError as e:
-        fail(f"--multi-floor: {preset} buildings (M={M}) with local map L={base.L}: {e}")
-    t0 = time.perf_counter()
-    try:
-        buildings = generate_buildings(a.split, 0, a.buildings, a.floors_per_building, preset, M)
-    except FloorError as e:
-        fail(e)
+        fail(f"--multi-floor: {'mesh' if a.meshes else preset} buildings (M={M}) with local map L={base.L}: {e}")
+    if not a.meshes:
+        try:
+            buildings = generate_buildings(a.split, 0, a.buildings or 4, a.floors_per_building, preset, M)
+        except FloorError as e:
+            fail(e)
+        names, source = None, f"{preset} buildings of the {a.split} split"
     batch = stack_buildings(buildings)
     B, F = batch.cells.shape[:2]
     model, scenes = None, None
@@ -257,8 +275,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     mfw = MultiFloorWorld(cfg, topo, a.sensing, frames_per_floor=a.frames_per_floor, model=model,
                           camera_pitch_deg=a.camera_pitch)
     n_floors = np.asarray(batch.n_floors)
-    print(f"{B} {preset} buildings of the {a.split} split ({', '.join(map(str, n_floors))} floors; "
-          f"generated in {time.perf_counter() - t0:.0f} s), L={cfg.L} M={M}, {a.sensing} sensing, "
+    print(f"{B} {source} ({', '.join(map(str, n_floors))} floors; "
+          f"made in {time.perf_counter() - t0:.0f} s), L={cfg.L} M={M}, {a.sensing} sensing, "
           f"{mfw.frames_per_floor} frames per floor, seeds {a.seeds}")
     batch = jax.tree.map(jnp.asarray, batch)
     rows, per_building, speed, pictures = [], {}, [], []
@@ -314,7 +332,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
             t, cells[j], floor_z[j], tol, f"{label}, building {j}: {int(w.frame)} frames"))
     wall = time.perf_counter() - t_start
     results = {"argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(),
-               "commit": commit(), "preset": preset, "split": a.split, "sensing": a.sensing,
+               "commit": commit(), "preset": None if a.meshes else preset,
+               "split": None if a.meshes else a.split, "meshes": names, "sensing": a.sensing,
                "world": dataclasses.asdict(cfg), "topology": dataclasses.asdict(topo),
                "frames_per_floor": mfw.frames_per_floor, "camera_pitch_deg": mfw.camera_pitch_deg,
                "floors": n_floors.tolist(), "seeds": seeds,
@@ -375,7 +394,12 @@ def main(argv=None):
     mf = ap.add_argument_group("multi-floor (Table III)")
     mf.add_argument("--multi-floor", action="store_true",
                     help="explore buildings with every method inside the floor-stair topology")
-    mf.add_argument("--buildings", type=int, default=4, help="buildings of the split")
+    mf.add_argument("--buildings", type=int, help="buildings of the split (default 4), or the first "
+                    "N of --meshes (default: all)")
+    mf.add_argument("--meshes", metavar="PATH", help="real buildings instead of procedural ones: a mesh "
+                    f"file ({', '.join(MESH_EXTENSIONS)}; metres) or a folder of them (envs.mesh_import)")
+    mf.add_argument("--up", default="auto", choices=UP_CHOICES,
+                    help="the meshes' up axis (default: found from their horizontal surfaces)")
     mf.add_argument("--floors-per-building", type=int, help="floors of each building (default: 2-4, drawn)")
     mf.add_argument("--sensing", default="2d", choices=SENSING,
                     help="the 2D raycaster, or the mjx depth camera with semantic mapping")
@@ -416,6 +440,8 @@ def main(argv=None):
          lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap)) for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
+    if (a.meshes or a.up != "auto") and not a.multi_floor:
+        fail("--meshes and --up are --multi-floor options")
     if a.multi_floor:
         return multi_floor(a, argv, methods, checkpoints, over, seeds, t_start)
     datasets = [load_dataset(n, a, checkpoints) for n in ds_names]

@@ -60,6 +60,7 @@ LANDING = 20          # cells clear in front of each short side (1.0 m): the ope
 SIDE = 16             # cells beside each long side (0.8 m): a passage this wide or none
 SLAB = 0.1            # m, floor slab thickness (mesh only)
 BANK = 16             # procedural floors drawn per attempt (one shape: one compile)
+START_CLEAR_M = 1.0   # m from any stair for make_building's start (imported buildings)
 CUT_OFF = 0.08        # largest fraction of a floor's navigable space a stair may cut off
 PLAN_STRIDE = WorldConfig.plan_stride  # the local planner's cell, in map cells
 
@@ -497,7 +498,9 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
                   start_floor=0, agent_radius=AGENT_RADIUS) -> Building:
     """A Building from per-floor cells (uint8 [F, M, M] with OCCUPIED / OUTSIDE / STAIR set) and
     stairs (dicts x, y, axis, length, width, floors, steps). Each floor's NAVIGABLE component is
-    its largest one, seeded at the cell of it nearest its centroid."""
+    its largest one, seeded (the floor's start) at the cell of it nearest its centroid that lies
+    at least START_CLEAR_M from any stair (a start on a stair would begin the episode climbing);
+    failing that, off the stairs; failing that, anywhere in it."""
     cells = np.array(cells, np.uint8) & np.uint8(BLOCKED | STAIR)
     radius_cells = agent_radius / resolution
     starts = []
@@ -509,7 +512,11 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
             raise FloorError(f"make_building: floor {f} has no free cell the agent fits in "
                              f"(radius {agent_radius} m)")
         rr, cc = np.nonzero(labels == np.argmax(np.bincount(labels.ravel())[1:]) + 1)
-        i = np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2)
+        clear = ndimage.distance_transform_edt((cells[f] & STAIR) == 0)[rr, cc] * resolution
+        for ok in (clear >= START_CLEAR_M, clear > 0, np.ones_like(clear, bool)):
+            if ok.any():
+                break
+        i = np.argmin(np.where(ok, (rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2, np.inf))
         starts.append((rr[i], cc[i]))
         nav, exp = navigable_and_explorable(free, starts[-1], radius_cells)
         cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8) | np.where(exp, EXPLORABLE, 0).astype(np.uint8)

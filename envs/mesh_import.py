@@ -4,7 +4,9 @@
      ceilings lie at a few heights; walls at many positions): the share of their area in the
      LEVELS fullest 0.1 m bins. ``up="auto"`` takes the best axis and fails when the runner-up
      is within AMBIGUOUS; a given ``up`` fails when another axis is clearly better. The mesh is
-     then turned to z up (y up: (x, y, z) -> (x, -z, y)).
+     then turned to z up (y up: (x, y, z) -> (x, -z, y)). The sign cannot be read off the
+     geometry (a slab's two faces point both ways), so "auto" takes +; an upside-down mesh needs
+     ``up="-z"`` (or "-x", "-y": the + turn, then half a turn about x).
   2. Floor heights: the histogram of upward-facing face area over height; a level is a floor if
      the agent's disk fits on ``min_floor_area`` m^2 of it (wall and furniture tops do not) and on
      at least a quarter of the best floor's area; levels closer than ``min_storey`` merge.
@@ -20,6 +22,8 @@
   5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
 Every problem raises FloorError naming the file and what was expected.
 """
+from pathlib import Path
+
 import numpy as np
 import shapely
 import trimesh
@@ -33,6 +37,9 @@ AMBIGUOUS = 0.1      # a runner-up axis within this score of the best makes "aut
 FLAT = 0.98          # |cos| between a face normal and an axis for "perpendicular"
 TO_Z_UP = {"x": [[0, 1, 0], [0, 0, 1], [1, 0, 0]], "y": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
            "z": np.eye(3)}
+TO_Z_UP.update({"-" + a: np.diag([1.0, -1.0, -1.0]) @ np.asarray(r, float) for a, r in TO_Z_UP.items()})
+UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")
+MESH_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply", ".stl")   # what trimesh reads as one mesh
 
 
 def read_mesh(path):
@@ -70,20 +77,23 @@ def check_scale(mesh, path):
 
 
 def choose_up(mesh, up, path):
+    """The up axis as a key of TO_Z_UP ("x" .. "-z"), checked against the mesh's level scores."""
     s = up_scores(mesh)
     best = int(np.argmax(s))
     if up == "auto":
         second = np.sort(s)[-2]
         if s[best] - second < AMBIGUOUS:
             raise FloorError(f"{path}: up axis ambiguous (level scores x, y, z = "
-                             f"{np.round(s, 2).tolist()}); expected up='x', 'y' or 'z'")
+                             f"{np.round(s, 2).tolist()}); give up: one of {', '.join(map(repr, UP_CHOICES[1:]))}")
         return AXES[best]
-    if up not in AXES:
-        raise FloorError(f"{path}: up is {up!r}; expected 'x', 'y', 'z' or 'auto'")
-    if s[best] - s[AXES.index(up)] >= AMBIGUOUS:
+    signed = up[1:] if isinstance(up, str) and up[:1] == "+" else up
+    if signed not in TO_Z_UP:
+        raise FloorError(f"{path}: up is {up!r}; expected one of {', '.join(map(repr, UP_CHOICES))}")
+    if s[best] - s[AXES.index(signed[-1])] >= AMBIGUOUS:
         raise FloorError(f"{path}: up='{up}' contradicts the mesh: its horizontal surfaces say "
-                         f"up='{AXES[best]}' (level scores x, y, z = {np.round(s, 2).tolist()})")
-    return up
+                         f"up='{AXES[best]}' or '-{AXES[best]}' (level scores x, y, z = "
+                         f"{np.round(s, 2).tolist()})")
+    return signed
 
 
 def raster_faces(tris, origin, resolution, M):
@@ -195,22 +205,43 @@ def find_stairs(mesh, floor_z, margin=(0.05, 0.15)):
     return stairs
 
 
-def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_SIZE,
-                       slice_heights=(0.3, 0.9, 1.4), min_floor_area=4.0, min_storey=1.8,
-                       agent_radius=AGENT_RADIUS) -> Building:
-    """A Building from a mesh file in metres (GLB / OBJ / PLY via trimesh); ``up`` is "x", "y",
-    "z" or "auto". The grid (``origin`` (x, y) of cell (0, 0) in the z-up frame, M x M cells of
-    ``resolution``) defaults to the mesh's footprint with 0.5 m of margin."""
+def z_up_mesh(path, up):
+    """(the mesh of ``path`` turned to z up, the up it was read with: a key of TO_Z_UP)."""
     mesh = read_mesh(path)
     check_scale(mesh, path)
     up = choose_up(mesh, up, path)
     mesh.vertices = mesh.vertices @ np.asarray(TO_Z_UP[up], float).T
-    lo, hi = mesh.bounds[0, :2], mesh.bounds[1, :2]
-    if origin is None:
-        origin = np.floor((lo - 0.5) / resolution) * resolution
-    origin = np.asarray(origin, float)
+    return mesh, up
+
+
+def grid_size(mesh, resolution=CELL_SIZE):
+    """Cells (a multiple of 8) of the square grid that holds a z-up mesh's footprint and 0.5 m of margin."""
+    return int(np.ceil((np.max(np.ptp(mesh.bounds[:, :2], 0)) + 1.0) / resolution / 8) * 8)
+
+
+def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_SIZE,
+                       slice_heights=(0.3, 0.9, 1.4), min_floor_area=4.0, min_storey=1.8,
+                       agent_radius=AGENT_RADIUS, mesh=None) -> Building:
+    """A Building from a mesh file in metres (GLB / OBJ / PLY via trimesh); ``up`` is one of
+    UP_CHOICES. The grid: ``origin`` (x, y) of cell (0, 0) in the z-up frame, M x M cells of
+    ``resolution``. Without an origin the mesh's footprint, with 0.5 m of margin, is centred in
+    the grid; without M the grid is that footprint (``grid_size``). A footprint the grid does
+    not hold is an error (the mesh would be cut), naming the M it needs. ``mesh``: the file's
+    ``z_up_mesh`` (path and up), already read."""
+    mesh, up = mesh or z_up_mesh(path, up)
+    need = grid_size(mesh, resolution)
     if M is None:
-        M = int(np.ceil((np.max(hi - origin) + 0.5) / resolution / 8) * 8)
+        M = need
+    hint = "" if origin is None else " and an origin that holds it"
+    if origin is None:
+        centre = mesh.bounds[:, :2].mean(0)
+        origin = np.floor((centre - M * resolution / 2) / resolution) * resolution
+    origin = np.asarray(origin, float)
+    if np.any(mesh.bounds[0, :2] < origin - resolution) or \
+            np.any(mesh.bounds[1, :2] > origin + (M + 1) * resolution):
+        raise FloorError(f"{path}: the mesh's footprint ({np.round(np.ptp(mesh.bounds[:, :2], 0), 2).tolist()} "
+                         f"m, up='{up}') does not fit the grid of M={M} cells of {resolution} m from "
+                         f"origin {np.round(origin, 3).tolist()}; it needs M >= {need}{hint}")
     floor_z, floor_mask = floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey,
                                        agent_radius)
     if not floor_z:
@@ -233,3 +264,30 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
         cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)
     return make_building(cells, floor_z, stairs, resolution=resolution, origin=origin,
                          agent_radius=agent_radius)
+
+
+def mesh_files(path):
+    """A mesh file, or the mesh files of a folder sorted by name."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise FloorError(f"{path}: no such mesh file or folder")
+    files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    if not files:
+        raise FloorError(f"{path}: no mesh files in the folder; expected files ending in "
+                         f"{', '.join(MESH_EXTENSIONS)}")
+    return files
+
+
+def load_building_meshes(path, up="auto", *, limit=None, M=None, multiple=8, min_M=0, **kw):
+    """(buildings, names) of a mesh file or the first ``limit`` of a folder, on one grid size (so
+    they stack): ``M``, or the smallest multiple of ``multiple`` that holds every footprint and
+    ``min_M``."""
+    files = mesh_files(path)[:limit]
+    meshes = [z_up_mesh(p, up) for p in files]
+    res = kw.get("resolution", CELL_SIZE)
+    if M is None:
+        need = max([min_M] + [grid_size(m, res) for m, _ in meshes])
+        M = -(-need // multiple) * multiple
+    return [load_building_mesh(p, M=M, mesh=m, **kw) for p, m in zip(files, meshes)], [p.name for p in files]

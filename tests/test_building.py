@@ -178,6 +178,9 @@ def test_mesh_round_trip(buildings, tmp_path, ext, up):
     got = load_building_mesh(path, up=up, origin=b.origin, M=b.cells.shape[-1])
     np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.01)
     for f in range(int(b.n_floors)):
+        sr, sc = np.nonzero(got.cells[f] & STAIR)    # each start is navigable and >= 1 m from the stairs
+        r, c = got.starts[f]
+        assert got.cells[f, r, c] & NAVIGABLE and np.hypot(sr - r, sc - c).min() * 0.05 >= 1.0 - 1e-6
         src, imp = (b.cells[f] & OCCUPIED) > 0, (got.cells[f] & OCCUPIED) > 0
         assert (src & imp).sum() / (src | imp).sum() > 0.9
         src, imp = (b.cells[f] & OUTSIDE) > 0, (got.cells[f] & OUTSIDE) > 0
@@ -189,6 +192,29 @@ def test_mesh_round_trip(buildings, tmp_path, ext, up):
         np.testing.assert_allclose(got.stair_axis[k], b.stair_axis[s], atol=1e-3)
         np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
         assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.06)
+
+
+def test_mesh_upside_down_and_grid(buildings, tmp_path):
+    b = buildings[3]
+    path = export_building(b, tmp_path / "building.obj")
+    grid = dict(origin=b.origin, M=b.cells.shape[-1])
+    want = load_building_mesh(path, up="z", **grid)
+    mesh = trimesh.load(path, force="mesh")
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0]))   # upside down
+    mesh.export(tmp_path / "flipped.obj")
+    got = load_building_mesh(tmp_path / "flipped.obj", up="-z", **grid)
+    np.testing.assert_allclose(got.floor_z, want.floor_z, atol=1e-3)
+    assert np.mean(got.cells != want.cells) < 1e-3          # float noise of the turn at cell edges
+    # no origin: the footprint is centred in a larger grid, and nothing is cut
+    need = load_building_mesh(path, up="z")
+    big = load_building_mesh(path, up="z", M=need.cells.shape[-1] + 80)
+    for flag in (OCCUPIED, EXPLORABLE):
+        assert ((big.cells & flag) > 0).sum() == pytest.approx(((need.cells & flag) > 0).sum(), rel=0.02)
+    with pytest.raises(FloorError, match=f"building.obj: .*does not fit the grid of M=64 .*needs M >= "
+                                         f"{need.cells.shape[-1]}"):
+        load_building_mesh(path, up="z", M=64)
+    with pytest.raises(FloorError, match="flipped.obj: up is 'down'; expected one of 'auto'"):
+        load_building_mesh(tmp_path / "flipped.obj", up="down")
 
 
 def test_mesh_import_errors(buildings, tmp_path):

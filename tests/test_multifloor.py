@@ -11,8 +11,9 @@ import pytest
 
 import eval as ev
 from envs import depth, frontier
-from envs.building import STAIR, stack_buildings, stair_ends
+from envs.building import STAIR, export_building, stack_buildings, stair_ends
 from envs.floor import EXPLORABLE, NAVIGABLE
+from envs.mesh_import import grid_size, z_up_mesh
 from envs.multifloor import (MultiFloorWorld, depth_scenes, floor_coverage, generate_buildings,
                              run_building_episodes)
 from envs.pytree import replace
@@ -230,6 +231,33 @@ def test_cli_multi_floor_writes_every_output(tmp_path):
         assert img is not None and min(img.shape[:2]) > 50, name
     with pytest.raises(SystemExit, match="--rows is not used with --multi-floor"):
         ev.main(["--multi-floor", "--methods", "random", "--rows", str(tmp_path / "b.md")])
+
+
+def test_cli_multi_floor_on_building_meshes(buildings, tmp_path):
+    """--meshes: real buildings from mesh files (here the two procedural ones exported, z up), on
+    one grid, a multiple of L, that holds both footprints; each is found with its floors and the
+    explorer covers them."""
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    export_building(buildings[0], folder / "a.obj")
+    export_building(buildings[1], folder / "b.obj")
+    (folder / "notes.txt").write_text("not a mesh")
+    out = tmp_path / "run"
+    res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "nearest_frontier",
+                   "--frames-per-floor", "50", "--set", "L=120", "--video", "0", "--out", str(out)])
+    assert res["meshes"] == ["a.obj", "b.obj"] and res["floors"] == [2, 2]
+    need = max(grid_size(z_up_mesh(folder / n, "z")[0]) for n in res["meshes"])
+    M = res["world"]["M"]
+    assert M % 120 == 0 and need <= M < need + 120 and res["topology"]["M"] == M
+    assert all(0.05 < max(r["coverage"]) <= 1.0 for r in res["buildings"]["Nearest Frontier"])
+    for bad, says in ((["--meshes", str(folder), "--preset", "small"], "--preset is not used with --meshes"),
+                      (["--meshes", str(tmp_path / "none")], "none: no such mesh file or folder"),
+                      (["--meshes", str(out)], "run: no mesh files in the folder"),
+                      (["--meshes", str(folder / "a.obj"), "--up", "z", "--map-M", "120"], "a.obj: .*needs M >= ")):
+        with pytest.raises(SystemExit, match=says):
+            ev.main(["--multi-floor", "--methods", "random"] + bad)
+    with pytest.raises(SystemExit, match="--meshes and --up are --multi-floor options"):
+        ev.main(["--meshes", str(folder), "--methods", "random"])
 
 
 @pytest.mark.parametrize("kw, says", [(dict(camera_pitch_deg=95.0), "camera_pitch_deg is 95.0"),
