@@ -373,7 +373,8 @@ def main(argv=None):
     ap.add_argument("--map-M", type=int, default=None,
                     help="global map size M for map folders (default 480) and --multi-floor buildings "
                     "(default: the preset's M, or the checkpoints' training M if larger, so a learned "
-                    "policy reads its global channels at the scale it was trained on)")
+                    "policy reads its global channels at the scale it was trained on; --meshes: the "
+                    "smallest multiple of L holding every footprint and that training M)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a WorldConfig override for every data set (repeatable), "
                     "e.g. --set episode_frames=1000")

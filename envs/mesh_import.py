@@ -221,14 +221,14 @@ def grid_size(mesh, resolution=CELL_SIZE):
 
 def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_SIZE,
                        slice_heights=(0.3, 0.9, 1.4), min_floor_area=4.0, min_storey=1.8,
-                       agent_radius=AGENT_RADIUS, mesh=None) -> Building:
+                       agent_radius=AGENT_RADIUS, z_up=None) -> Building:
     """A Building from a mesh file in metres (GLB / OBJ / PLY via trimesh); ``up`` is one of
     UP_CHOICES. The grid: ``origin`` (x, y) of cell (0, 0) in the z-up frame, M x M cells of
     ``resolution``. Without an origin the mesh's footprint, with 0.5 m of margin, is centred in
     the grid; without M the grid is that footprint (``grid_size``). A footprint the grid does
-    not hold is an error (the mesh would be cut), naming the M it needs. ``mesh``: the file's
-    ``z_up_mesh`` (path and up), already read."""
-    mesh, up = mesh or z_up_mesh(path, up)
+    not hold is an error (the mesh would be cut), naming the M it needs. ``z_up``: the file's
+    ``z_up_mesh(path, up)``, already read."""
+    mesh, up = z_up or z_up_mesh(path, up)
     need = grid_size(mesh, resolution)
     if M is None:
         M = need
@@ -285,9 +285,8 @@ def load_building_meshes(path, up="auto", *, limit=None, M=None, multiple=8, min
     they stack): ``M``, or the smallest multiple of ``multiple`` that holds every footprint and
     ``min_M``."""
     files = mesh_files(path)[:limit]
-    meshes = [z_up_mesh(p, up) for p in files]
-    res = kw.get("resolution", CELL_SIZE)
+    read = [z_up_mesh(p, up) for p in files]
     if M is None:
-        need = max([min_M] + [grid_size(m, res) for m, _ in meshes])
+        need = max([min_M] + [grid_size(m, kw.get("resolution", CELL_SIZE)) for m, _ in read])
         M = -(-need // multiple) * multiple
-    return [load_building_mesh(p, M=M, mesh=m, **kw) for p, m in zip(files, meshes)], [p.name for p in files]
+    return [load_building_mesh(p, M=M, z_up=r, **kw) for p, r in zip(files, read)], [p.name for p in files]
