@@ -1,4 +1,5 @@
 """The trained bundles shipped in lite_jax/bundles load, and LITE-2D beats random goals with them."""
+import dataclasses
 import os
 
 import jax
@@ -27,8 +28,11 @@ def test_shipped_bundle_loads_and_answers(name):
 
 
 def test_shipped_lite2d_beats_random_goals_on_test_floors():
+    """Half episodes (500 frames) of the bundle's world: where the learned policy's early lead is
+    widest, in half the CPU time of full ones (16 test floors, seed 0: 0.804 vs 0.675; full
+    1000-frame episodes 0.920 vs 0.838)."""
     policy, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
-    world = World(WorldConfig(**spec["world"]))
+    world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=500))
     n = 16
     params = EnvParams.from_floors(generate_split("hm3d", "test", 0, n, M=world.config.M))
     ids = jnp.arange(n)
@@ -37,5 +41,4 @@ def test_shipped_lite2d_beats_random_goals_on_test_floors():
     key = jax.random.PRNGKey(0)
     cr_policy = np.asarray(ev(policy_goals(policy, world.config), key))
     cr_random = np.asarray(ev(random_goals(world.config.L), key))
-    # 32 test floors: 0.884 vs 0.787 (RESULTS.md); the first 6 alone are too easy to separate them
-    assert cr_policy.mean() > cr_random.mean() + 0.02, (cr_policy, cr_random)
+    assert cr_policy.mean() > cr_random.mean() + 0.05, (cr_policy, cr_random)
