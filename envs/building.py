@@ -512,7 +512,9 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
             raise FloorError(f"make_building: floor {f} has no free cell the agent fits in "
                              f"(radius {agent_radius} m)")
         rr, cc = np.nonzero(labels == np.argmax(np.bincount(labels.ravel())[1:]) + 1)
-        clear = ndimage.distance_transform_edt((cells[f] & STAIR) == 0)[rr, cc] * resolution
+        stair = (cells[f] & STAIR) > 0
+        clear = ndimage.distance_transform_edt(~stair)[rr, cc] * resolution if stair.any() \
+            else np.full(rr.shape, np.inf)
         for ok in (clear >= START_CLEAR_M, clear > 0, np.ones_like(clear, bool)):
             if ok.any():
                 break

@@ -10,7 +10,7 @@ from scipy import ndimage
 
 from envs import depth, planner
 from envs.building import (LABEL_STAIR, STAIR, building_boxes, export_building,
-                           generate_building, height_at, mjx_scene, stack_buildings,
+                           generate_building, height_at, make_building, mjx_scene, stack_buildings,
                            stair_ends, stair_mask, step_pose, world_to_cell)
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
                         navigable_and_explorable)
@@ -192,6 +192,17 @@ def test_mesh_round_trip(buildings, tmp_path, ext, up):
         np.testing.assert_allclose(got.stair_axis[k], b.stair_axis[s], atol=1e-3)
         np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
         assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.06)
+
+
+def test_make_building_starts_central_and_clear_of_the_stairs():
+    cells = np.full((1, 64, 64), OUTSIDE, np.uint8)
+    cells[0, 8:56, 8:56] = 0                                   # a 2.4 m room, no stairs
+    assert np.abs(make_building(cells, [0.0]).starts[0] - 31.5).max() <= 0.5
+    cells[0, 26:38, 26:38] = STAIR                            # a stair in its middle
+    b = make_building(cells, [0.0])
+    r, c = b.starts[0]
+    sr, sc = np.nonzero(cells[0] & STAIR)
+    assert b.cells[0, r, c] & NAVIGABLE and np.hypot(sr - r, sc - c).min() * 0.05 >= 1.0
 
 
 def test_mesh_upside_down_and_grid(buildings, tmp_path):
