@@ -242,7 +242,6 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     preset = a.preset or "small"
     base = checkpoints[0].world if checkpoints else \
         MULTI_FLOOR_WORLD if preset == "small" and not a.meshes else PAPER_WORLD
-    M = a.map_M or max([PRESETS[preset].default_M] + [c.world.M for c in checkpoints])
     t0 = time.perf_counter()
     if a.meshes:   # real buildings on one grid: a multiple of L that holds every footprint and the
         try:       # checkpoints' training M
@@ -253,6 +252,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         except FloorError as e:
             fail(e)
         M, source = buildings[0].cells.shape[-1], "meshes " + ", ".join(names[:3]) + (", ..." if names[3:] else "")
+    else:
+        M = a.map_M or max([PRESETS[preset].default_M] + [c.world.M for c in checkpoints])
     try:
         cfg = dataclasses.replace(base, **over, M=M)
     except ValueError as e:
