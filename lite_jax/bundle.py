@@ -310,6 +310,9 @@ def load_any(path):
         policy, spec = load_bundle(path)
         return spec["policy"], policy, spec["world"], spec.get("training", {}).get("preset") or "hm3d"
     meta = checkpoint.load_meta(path)
+    if not meta:
+        raise ValueError(f"{path}.json: missing; train.py writes this metadata (policy, config) "
+                         f"beside every checkpoint: copy it with the .npz")
     name = meta.get("policy")
     if name not in POLICIES:
         raise ValueError(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")

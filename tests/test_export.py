@@ -87,6 +87,9 @@ def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
     checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, dict(meta, policy="lite3d"))
     with pytest.raises(ValueError, match="policy.npz.json: unknown policy 'lite3d'"):
         load_any(str(tmp_path / "run"))
+    os.remove(tmp_path / "run" / "policy.npz.json")
+    with pytest.raises(ValueError, match="policy.npz.json: missing; train.py writes"):
+        load_any(str(tmp_path / "run"))
 
 
 def test_hand_written_safetensors_equals_the_package(lite2d_bundle, tmp_path):
