@@ -7,21 +7,27 @@
      then turned to z up (y up: (x, y, z) -> (x, -z, y)). The sign cannot be read off the
      geometry (a slab's two faces point both ways), so "auto" takes +; an upside-down mesh needs
      ``up="-z"`` (or "-x", "-y": the + turn, then half a turn about x).
-  2. Floor heights: the histogram of upward-facing face area over height; a level is a floor if
-     the agent's disk fits on ``min_floor_area`` m^2 of it (wall and furniture tops do not) and on
-     at least a quarter of the best floor's area; levels closer than ``min_storey`` merge.
+  2. Floor heights: the histogram of upward-facing (walkable: within 25 deg of up, as a scan's
+     noise tilts small faces) face area over height; a level's mask, closed by the agent's disk
+     (holes it spans are floor), is a floor if the agent's disk fits on ``min_floor_area`` m^2 of
+     it (wall and furniture tops do not) and on at least a quarter of the best floor's area;
+     levels closer than ``min_storey`` merge.
   3. Occupancy per floor: sections at ``slice_heights`` above the floor (the agent's height band),
      each rasterised at the cell centres by the winding number of its oriented segments (so
-     boxes touching face to face are one solid), plus the cells just behind each segment (sampled at most every half cell) (walls
-     of a scan are single surfaces); the union over heights is OCCUPIED.
-  4. Stairs: upward faces strictly between two consecutive floors form connected regions; a
-     region whose heights span half the storey or more in at least 3 levels is a stair. Its
-     rectangle is the region's minimum rotated rectangle, lengthened by one tread at its top (the
-     top step is flush with the upper floor), its axis points up the heights. Stair cells are free
-     and STAIR on both floors.
+     boxes touching face to face are one solid), plus the cells just behind each segment, sampled
+     at most every half cell (walls of a scan are single surfaces); the union over heights is
+     OCCUPIED.
+  4. Stairs: upward faces strictly between two consecutive floors form connected regions (parts
+     within JOIN joined); a region whose heights span half the storey or more in at least 3
+     treads (peaks of its area over height) and whose treads rise along its long axis, each by
+     MIN_TREAD or more, is a stair (a bookshelf's stacked shelves, or a turning stair, are not:
+     left out, with a warning when they climb the whole storey). Its rectangle is the region's
+     minimum rotated rectangle, lengthened by one tread at its top (the top step is flush with the
+     upper floor), its axis points up the heights. Stair cells are free and STAIR on both floors.
   5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
 Every problem raises FloorError naming the file and what was expected.
 """
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +41,10 @@ AXES = "xyz"
 LEVELS = 12          # bins that count as "few levels" for the up-axis score
 AMBIGUOUS = 0.1      # a runner-up axis within this score of the best makes "auto" fail
 FLAT = 0.98          # |cos| between a face normal and an axis for "perpendicular"
+WALKABLE = 0.9      # cos of the steepest walkable slope (25 deg: a scan's noise tilts small faces)
+RISER_GAP = 0.05     # m: upward faces this close in height are one tread (risers are >= 0.1 m)
+MIN_TREAD = 0.15     # m: the least run of a stair's step (building codes ask >= 0.22 m)
+JOIN = 0.025         # m: upward faces this close in plan are one surface (half a cell)
 TO_Z_UP = {"x": [[0, 1, 0], [0, 0, 1], [1, 0, 0]], "y": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
            "z": np.eye(3)}
 TO_Z_UP.update({"-" + a: np.diag([1.0, -1.0, -1.0]) @ np.asarray(r, float) for a, r in TO_Z_UP.items()})
@@ -147,7 +157,7 @@ def section_occupancy(mesh, z, origin, resolution, M):
 
 def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_radius):
     """Floor heights (sorted) and their floor masks, from the upward faces' area histogram."""
-    up = mesh.face_normals[:, 2] > FLAT
+    up = mesh.face_normals[:, 2] > WALKABLE
     tris, h, w = mesh.triangles[up], mesh.triangles_center[up, 2], mesh.area_faces[up]
     if w.size == 0:
         return [], []
@@ -162,6 +172,7 @@ def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_
             continue
         near = np.abs(h - z) <= 0.05
         mask = raster_faces(tris[near], origin, resolution, M)
+        mask = ~_shift_any(~_shift_any(mask, offs), offs)    # closed: holes the agent spans are floor
         walkable = (~_shift_any(~mask, offs)).sum() * resolution ** 2
         if walkable >= min_floor_area:
             levels.append((float(np.average(h[near], weights=w[near])), walkable, mask))
@@ -170,10 +181,31 @@ def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_
     return [z for z, _ in levels], [m for _, m in levels]
 
 
-def find_stairs(mesh, floor_z, margin=(0.05, 0.15)):
-    """Stairs (dicts for make_building) between consecutive floors."""
-    up = mesh.face_normals[:, 2] > FLAT
-    tris, c = mesh.triangles[up], mesh.triangles_center[up]
+def tread_levels(h, w):
+    """Tread heights of a stair's upward faces at heights ``h`` with areas ``w``: the peaks of
+    their area over height (1 cm bins, the highest within RISER_GAP), each with the area within
+    half a RISER_GAP of it; a peak of less than a quarter of the median tread's area is no tread
+    (a noisy riser's slivers, which also join treads in height: no single-linkage chain)."""
+    b = np.round(h / 0.01).astype(np.int64)
+    hist = np.bincount(b - b.min(), w)
+    r = int(round(RISER_GAP / 0.01))
+    smooth = np.convolve(hist, np.ones(3), "same")
+    pad = np.pad(smooth, r)
+    window = np.lib.stride_tricks.sliding_window_view(pad, 2 * r + 1).max(1)
+    peaks = np.nonzero((smooth > 0) & (smooth >= window))[0]
+    peaks = peaks[np.insert(np.diff(peaks) > r, 0, True)]          # one of a flat top's bins
+    area = np.array([hist[max(0, i - r // 2):i + r // 2 + 1].sum() for i in peaks])
+    keep = area >= np.median(area) / 4
+    return (peaks[keep] + b.min()) * 0.01
+
+
+def find_stairs(mesh, floor_z, path="mesh", margin=(0.05, 0.15)):
+    """Stairs (dicts for make_building) between consecutive floors. A region of upward faces
+    that spans half the storey in 3 or more treads but does not rise along one axis (treads
+    stacked, e.g. a bookshelf, or a turning stair) is not a straight stair: it is left out, with
+    a warning when it spans the whole storey."""
+    up = mesh.face_normals[:, 2] > WALKABLE
+    tris, c, w = mesh.triangles[up], mesh.triangles_center[up], mesh.area_faces[up]
     stairs = []
     for i in range(len(floor_z) - 1):
         z0, z1 = floor_z[i], floor_z[i + 1]
@@ -182,11 +214,13 @@ def find_stairs(mesh, floor_z, margin=(0.05, 0.15)):
             continue
         polys = shapely.polygons(tris[sel][:, :, :2])
         region = shapely.union_all(shapely.make_valid(polys[shapely.area(polys) > 1e-10]))
-        for part in getattr(region, "geoms", [region]):
-            inside = shapely.contains_xy(part.buffer(1e-6), c[sel, 0], c[sel, 1])
-            hz = c[sel][inside, 2]
-            levels = np.unique(np.round(hz, 2))
-            if levels.size < 3 or hz.max() - hz.min() < 0.5 * (z1 - z0):
+        # parts closer than JOIN are one surface (a scan's noise opens slivers between treads)
+        for joined in getattr(region.buffer(JOIN), "geoms", [region.buffer(JOIN)]):
+            part = region.intersection(joined)
+            inside = shapely.contains_xy(joined, c[sel, 0], c[sel, 1])
+            xy, hz = c[sel][inside, :2], c[sel][inside, 2]
+            treads = tread_levels(hz, w[sel][inside])
+            if treads.size < 3 or hz.max() - hz.min() < 0.5 * (z1 - z0):
                 continue
             corners = np.asarray(shapely.oriented_envelope(part).exterior.coords)[:4]
             e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
@@ -195,13 +229,22 @@ def find_stairs(mesh, floor_z, margin=(0.05, 0.15)):
             length = np.linalg.norm(axis)
             axis = axis / length
             centre = corners.mean(0)
-            along = (c[sel][inside, :2] - centre) @ axis
+            along = (xy - centre) @ axis
             if np.sum(along * (hz - hz.mean())) < 0:
-                axis = -axis
-            tread = length / levels.size
+                axis, along = -axis, -along
+            # a straight stair: each tread further along the axis than the one below, by a tread
+            at = np.array([along[np.abs(hz - t) <= RISER_GAP / 2].mean() for t in treads])
+            tread = length / treads.size
+            if np.any(np.diff(at) < MIN_TREAD) or tread < MIN_TREAD:
+                if hz.max() - hz.min() >= 0.9 * (z1 - z0) - margin[1]:
+                    warnings.warn(f"{path}: upward faces at {np.round(centre, 2).tolist()} m climb from "
+                                  f"floor {i} to floor {i + 1} in {treads.size} treads (at {np.round(treads, 2).tolist()} m) but not along "
+                                  f"one axis (treads' positions along it {np.round(at, 2).tolist()} m); "
+                                  f"only straight stairs are modelled: left out", stacklevel=3)
+                continue
             stairs.append(dict(x=centre[0] + axis[0] * tread / 2, y=centre[1] + axis[1] * tread / 2,
                                axis=axis, length=length + tread, width=width, floors=(i, i + 1),
-                               steps=levels.size + 1))
+                               steps=treads.size + 1))
     return stairs
 
 
@@ -248,7 +291,7 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
         raise FloorError(f"{path}: no floor found (up='{up}'); expected an upward-facing surface "
                          f"where the agent (radius {agent_radius} m) fits on {min_floor_area} m^2")
     F = len(floor_z)
-    stairs = find_stairs(mesh, floor_z)
+    stairs = find_stairs(mesh, floor_z, path)
     cells = np.zeros((F, M, M), np.uint8)
     for f in range(F):
         occ = np.zeros((M, M), bool)

@@ -9,7 +9,7 @@ import trimesh
 from scipy import ndimage
 
 from envs import depth, planner
-from envs.building import (LABEL_STAIR, STAIR, building_boxes, export_building,
+from envs.building import (LABEL_STAIR, STAIR, building_boxes, building_mesh, export_building,
                            generate_building, height_at, make_building, mjx_scene, stack_buildings,
                            stair_ends, stair_mask, step_pose, world_to_cell)
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
@@ -192,6 +192,60 @@ def test_mesh_round_trip(buildings, tmp_path, ext, up):
         np.testing.assert_allclose(got.stair_axis[k], b.stair_axis[s], atol=1e-3)
         np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
         assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.06)
+
+
+def scan_like(b, rng, noise=0.01, edge=0.25, stair_edge=0.1):
+    """A building's mesh as a scan sees it: one surface of small triangles (``edge`` m, stairs
+    ``stair_edge`` m), every vertex jittered by ``noise`` m, and a bookshelf of eight shelves
+    (0.15-2.8 m: upward faces stacked over one spot) on floor 0, where it is most open."""
+    scene = building_mesh(b)
+    parts = []
+    for name, g in scene.geometry.items():
+        v, f = trimesh.remesh.subdivide_to_size(g.vertices, g.faces, stair_edge if name == "stairs" else edge)
+        parts.append(trimesh.Trimesh(v, f))
+    room = ndimage.distance_transform_edt((b.cells[0] & NAVIGABLE) > 0)
+    r, c = np.unravel_index(np.argmax(room), room.shape)
+    shelf = np.asarray(b.origin) + (np.array([c, r]) + 0.5) * float(b.resolution)
+    for h in np.linspace(0.15, 2.8, 8):
+        parts.append(trimesh.creation.box((1.0, 0.35, 0.02), trimesh.transformations.translation_matrix(
+            (shelf[0], shelf[1], float(b.floor_z[0]) + h))))
+    mesh = trimesh.util.concatenate(parts)
+    mesh.merge_vertices()                                  # one surface: shared vertices move together
+    mesh.vertices = mesh.vertices + rng.normal(0, noise, mesh.vertices.shape)
+    return mesh, shelf
+
+
+def test_mesh_import_of_a_scan_like_mesh(buildings, tmp_path):
+    """Noise (1 cm), small triangles and furniture do not move floors or stairs: every stair is
+    found with its steps (tread parts the noise splits are joined, riser slivers are no treads,
+    faces tilted by the noise still count as floor), walls stay within a cell, and a bookshelf,
+    whose shelves climb the storey over one spot, is no stair (left out, with a warning)."""
+    b = buildings[3]                                     # four floors, three stairs
+    mesh, shelf = scan_like(b, np.random.default_rng(0))
+    mesh.export(tmp_path / "scan.ply")
+    with pytest.warns(UserWarning, match="scan.ply: upward faces at .* climb from floor 0 to floor 1 "
+                                         "in 8 treads .* not along one axis"):
+        got = load_building_mesh(tmp_path / "scan.ply", up="z", origin=b.origin, M=b.cells.shape[-1])
+    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.02)
+    assert len(got.stair_on) == len(b.stair_on)
+    for s in range(len(b.stair_on)):
+        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
+        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
+        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
+        assert got.stair_steps[k] == b.stair_steps[s]
+        assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.1)
+    r, c = world_to_cell(b, shelf)
+    assert got.cells[0, r, c] & OCCUPIED and not got.cells[0, r, c] & STAIR
+    rows, cols = np.indices(b.cells.shape[1:])
+    near_shelf = (np.abs(rows - r) <= 8) & (np.abs(cols - c) <= 14)
+    for f in range(int(b.n_floors)):
+        src, imp = (b.cells[f] & OCCUPIED) > 0, (got.cells[f] & OCCUPIED) > 0
+        one = np.ones((3, 3), bool)
+        far = imp & ~ndimage.binary_dilation(src, one) & ~(near_shelf & (f == 0))   # beyond a cell of a wall
+        assert far.sum() <= 0.002 * src.sum()
+        assert not (src & ~ndimage.binary_dilation(imp, one)).any()
+        es, ei = (b.cells[f] & EXPLORABLE) > 0, (got.cells[f] & EXPLORABLE) > 0
+        assert (es & ei).sum() / (es | ei).sum() > 0.85
 
 
 def test_make_building_starts_central_and_clear_of_the_stairs():
