@@ -238,9 +238,10 @@ def find_stairs(mesh, floor_z, path="mesh", margin=(0.05, 0.15)):
             if np.any(np.diff(at) < MIN_TREAD) or tread < MIN_TREAD:
                 if hz.max() - hz.min() >= 0.9 * (z1 - z0) - margin[1]:
                     warnings.warn(f"{path}: upward faces at {np.round(centre, 2).tolist()} m climb from "
-                                  f"floor {i} to floor {i + 1} in {treads.size} treads (at {np.round(treads, 2).tolist()} m) but not along "
-                                  f"one axis (treads' positions along it {np.round(at, 2).tolist()} m); "
-                                  f"only straight stairs are modelled: left out", stacklevel=3)
+                                  f"floor {i} to floor {i + 1} in {treads.size} treads (at "
+                                  f"{np.round(treads, 2).tolist()} m) but not along one axis (treads' "
+                                  f"positions along it {np.round(at, 2).tolist()} m); only straight "
+                                  f"stairs are modelled: left out", stacklevel=3)
                 continue
             stairs.append(dict(x=centre[0] + axis[0] * tread / 2, y=centre[1] + axis[1] * tread / 2,
                                axis=axis, length=length + tread, width=width, floors=(i, i + 1),
