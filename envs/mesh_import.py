@@ -8,10 +8,10 @@
      geometry (a slab's two faces point both ways), so "auto" takes +; an upside-down mesh needs
      ``up="-z"`` (or "-x", "-y": the + turn, then half a turn about x).
   2. Floor heights: the histogram of upward-facing (walkable: within 25 deg of up, as a scan's
-     noise tilts small faces) face area over height; a level's mask, closed by the agent's disk
-     (holes it spans are floor), is a floor if the agent's disk fits on ``min_floor_area`` m^2 of
-     it (wall and furniture tops do not) and on at least a quarter of the best floor's area;
-     levels closer than ``min_storey`` merge.
+     noise tilts small faces) face area over height; a level's mask (the faces within 60 deg of
+     up at its height), closed by the agent's disk (gaps it spans are floor), is a floor if the
+     agent's disk fits on ``min_floor_area`` m^2 of it (wall and furniture tops do not) and on at
+     least a quarter of the best floor's area; levels closer than ``min_storey`` merge.
   3. Occupancy per floor: sections at ``slice_heights`` above the floor (the agent's height band),
      each rasterised at the cell centres by the winding number of its oriented segments (so
      boxes touching face to face are one solid), plus the cells just behind each segment, sampled
@@ -41,7 +41,8 @@ AXES = "xyz"
 LEVELS = 12          # bins that count as "few levels" for the up-axis score
 AMBIGUOUS = 0.1      # a runner-up axis within this score of the best makes "auto" fail
 FLAT = 0.98          # |cos| between a face normal and an axis for "perpendicular"
-WALKABLE = 0.9      # cos of the steepest walkable slope (25 deg: a scan's noise tilts small faces)
+WALKABLE = 0.9       # cos of the steepest walkable slope (25 deg: a scan's noise tilts small faces)
+FACING_UP = 0.5      # cos: a face this near up at a floor's height is floor (a noisy scan's smallest)
 RISER_GAP = 0.05     # m: upward faces this close in height are one tread (risers are >= 0.1 m)
 MIN_TREAD = 0.15     # m: the least run of a stair's step (building codes ask >= 0.22 m)
 JOIN = 0.025         # m: upward faces this close in plan are one surface (half a cell)
@@ -157,12 +158,13 @@ def section_occupancy(mesh, z, origin, resolution, M):
 
 def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_radius):
     """Floor heights (sorted) and their floor masks, from the upward faces' area histogram."""
-    up = mesh.face_normals[:, 2] > WALKABLE
-    tris, h, w = mesh.triangles[up], mesh.triangles_center[up, 2], mesh.area_faces[up]
-    if w.size == 0:
+    facing = mesh.face_normals[:, 2] > FACING_UP
+    tris, h, w = mesh.triangles[facing], mesh.triangles_center[facing, 2], mesh.area_faces[facing]
+    walk = mesh.face_normals[facing, 2] > WALKABLE
+    if not walk.any():
         return [], []
     bins = np.round(h / 0.05).astype(np.int64)
-    hist = np.bincount(bins - bins.min(), w)
+    hist = np.bincount(bins - bins.min(), np.where(walk, w, 0.0))
     peaks = [i for i in np.argsort(hist)[::-1] if hist[i] >= min_floor_area / 2]
     offs = disk_offsets(agent_radius / resolution)
     levels = []
@@ -172,9 +174,10 @@ def floor_levels(mesh, origin, resolution, M, min_floor_area, min_storey, agent_
             continue
         near = np.abs(h - z) <= 0.05
         mask = raster_faces(tris[near], origin, resolution, M)
-        mask = ~_shift_any(~_shift_any(mask, offs), offs)    # closed: holes the agent spans are floor
+        mask = ~_shift_any(~_shift_any(mask, offs), offs)    # closed: gaps the agent spans are floor
         walkable = (~_shift_any(~mask, offs)).sum() * resolution ** 2
         if walkable >= min_floor_area:
+            near &= walk
             levels.append((float(np.average(h[near], weights=w[near])), walkable, mask))
     best = max((a for _, a, _ in levels), default=0.0)
     levels = sorted((z, m) for z, a, m in levels if a >= best / 4)

@@ -248,6 +248,84 @@ def test_mesh_import_of_a_scan_like_mesh(buildings, tmp_path):
         assert (es & ei).sum() / (es | ei).sum() > 0.85
 
 
+def surface_scan(b, rng, noise=0.01):
+    """What a scanner sees of a building: only the surfaces that face its free space, one sided
+    (no wall, slab or step has a back): per free cell a floor quad (none over a stairwell) and a
+    ceiling quad, a wall quad on each edge to an OCCUPIED cell (facing the free cell), each
+    step's tread and riser; shared vertices jittered by ``noise`` m."""
+    res, o, F = float(b.resolution), np.asarray(b.origin, float), int(b.n_floors)
+    z = np.asarray(b.floor_z, float)
+    storey = np.append(np.diff(z[:F]), 3.0)
+    V, Q = [], []                                        # vertices, quads (counter-clockwise seen from the front)
+
+    def quad(corners):
+        Q.append(np.arange(4) + len(V) * 4)
+        V.append(corners)
+
+    for f in range(F):
+        cells = np.asarray(b.cells[f])
+        free = (cells & (OCCUPIED | OUTSIDE)) == 0
+        hole = np.zeros_like(free)                       # the stairwell: the stairs up to this floor
+        for st in range(len(b.stair_on)):
+            if b.stair_floors[st, 1] == f:
+                hole |= stair_mask(b, st)
+        top = z[f] + storey[f] - 0.1
+        for r, c in np.argwhere(free):
+            x0, y0 = o + np.array([c, r]) * res
+            x1, y1 = x0 + res, y0 + res
+            if not hole[r, c] and not cells[r, c] & STAIR:
+                quad([(x0, y0, z[f]), (x1, y0, z[f]), (x1, y1, z[f]), (x0, y1, z[f])])
+            quad([(x0, y0, top), (x0, y1, top), (x1, y1, top), (x1, y0, top)])
+            for dr, dc, a, bb in ((0, -1, (x0, y1), (x0, y0)), (0, 1, (x1, y0), (x1, y1)),
+                                  (-1, 0, (x0, y0), (x1, y0)), (1, 0, (x1, y1), (x0, y1))):
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < cells.shape[0] and 0 <= cc < cells.shape[1] and cells[rr, cc] & OCCUPIED:
+                    quad([(*bb, z[f]), (*a, z[f]), (*a, top), (*bb, top)])
+    centre, half, yaw, group = building_boxes(b)
+    for i in np.nonzero(group == 2)[0]:                 # steps: the tread, and the riser facing down the run
+        box = trimesh.creation.box(2 * half[i])
+        T = trimesh.transformations.rotation_matrix(yaw[i], [0, 0, 1])
+        T[:3, 3] = centre[i]
+        box.apply_transform(T)
+        n = box.face_normals
+        axis = np.array([np.cos(yaw[i]), np.sin(yaw[i]), 0.0])
+        keep = (n[:, 2] > 0.9) | (n @ axis < -0.9)
+        V.append(box.vertices[box.faces[keep]].reshape(-1, 3)); Q.append(None)
+    tris = []
+    for v, q in zip(V, Q):
+        v = np.asarray(v, float)
+        tris.append(v[[0, 1, 2, 0, 2, 3]].reshape(2, 3, 3) if q is not None else v.reshape(-1, 3, 3))
+    tris = np.concatenate(tris)
+    mesh = trimesh.Trimesh(tris.reshape(-1, 3), np.arange(tris.shape[0] * 3).reshape(-1, 3))
+    mesh.merge_vertices()
+    mesh.vertices = mesh.vertices + rng.normal(0, noise, mesh.vertices.shape)
+    return mesh
+
+
+def test_mesh_import_of_a_one_sided_scan(buildings, tmp_path):
+    """A scan has no backs: one-sided floors, ceilings, walls and steps, 1 cm of noise, the up
+    axis found (ceilings face down, floors up). Floors and stairs are found as in the solid mesh,
+    and the explorable area is the source's but for the noise's cell at walls (a wall's inside,
+    which no scan sees, is no floor the agent reaches)."""
+    b = buildings[3]
+    surface_scan(b, np.random.default_rng(1)).export(tmp_path / "scan.ply")
+    got = load_building_mesh(tmp_path / "scan.ply", origin=b.origin, M=b.cells.shape[-1])
+    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.02)
+    assert len(got.stair_on) == len(b.stair_on)
+    for s in range(len(b.stair_on)):
+        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
+        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
+        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
+        assert got.stair_steps[k] == b.stair_steps[s]
+    one = np.ones((3, 3), bool)
+    for f in range(int(b.n_floors)):
+        es, ei = (b.cells[f] & EXPLORABLE) > 0, (got.cells[f] & EXPLORABLE) > 0
+        assert (es & ei).sum() / (es | ei).sum() > 0.9
+        # explorable beyond a cell of the source's: only where a stair's rectangle, grown by the
+        # noise, opens a wall's inside (a few cells)
+        assert (ei & ~ndimage.binary_dilation(es, one)).sum() <= 0.001 * es.sum()
+
+
 def test_make_building_starts_central_and_clear_of_the_stairs():
     cells = np.full((1, 64, 64), OUTSIDE, np.uint8)
     cells[0, 8:56, 8:56] = 0                                   # a 2.4 m room, no stairs
