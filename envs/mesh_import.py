@@ -25,6 +25,7 @@
      minimum rotated rectangle, lengthened by one tread at its top (the top step is flush with the
      upper floor), its axis points up the heights. Stair cells are free and STAIR on both floors.
   5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
+  Floors that no stair found joins to floor 0 are named in a warning (an episode cannot reach them).
 Every problem raises FloorError naming the file and what was expected.
 """
 import warnings
@@ -309,6 +310,13 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
         occ &= ~stair
         cells[f] = np.where(occ, OCCUPIED, np.where(floor_mask[f] | stair, 0, OUTSIDE))
         cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)
+    joined = {0}
+    for _ in range(F):
+        joined |= {f for st in stairs if joined & set(st["floors"]) for f in st["floors"]}
+    if len(joined) < F:
+        warnings.warn(f"{path}: no stair found joins floor(s) {sorted(set(range(F)) - joined)} (at "
+                      f"{[round(floor_z[f], 2) for f in sorted(set(range(F)) - joined)]} m) to floor 0: "
+                      f"an episode from floor 0 cannot reach them (their CR counts 0)", stacklevel=2)
     return make_building(cells, floor_z, stairs, resolution=resolution, origin=origin,
                          agent_radius=agent_radius)
 

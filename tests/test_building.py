@@ -1,5 +1,7 @@
 """Buildings (envs/building.py), their meshes and import (envs/mesh_import.py), the mjx depth
 camera (envs/depth.py) and semantic mapping (envs/semantic_map.py)."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -324,6 +326,19 @@ def test_mesh_import_of_a_one_sided_scan(buildings, tmp_path):
         # explorable beyond a cell of the source's: only where a stair's rectangle, grown by the
         # noise, opens a wall's inside (a few cells)
         assert (ei & ~ndimage.binary_dilation(es, one)).sum() <= 0.001 * es.sum()
+
+
+def test_mesh_floor_no_stair_reaches_is_named(buildings, tmp_path):
+    """A building whose top stair is not in the mesh (an elevator, a turning stair left out):
+    the import says which floor no stair joins to floor 0."""
+    b = buildings[3]                                     # four floors, stairs 0-1, 1-2, 2-3
+    last = int(np.argmax(b.stair_floors[:, 1]))
+    on = b.stair_on.copy()
+    on[last] = False
+    export_building(dataclasses.replace(b, stair_on=on), tmp_path / "b.obj")
+    with pytest.warns(UserWarning, match=r"b.obj: no stair found joins floor\(s\) \[3\] \(at \[9.0\] m\)"):
+        got = load_building_mesh(tmp_path / "b.obj", up="z", origin=b.origin, M=b.cells.shape[-1])
+    assert len(got.stair_on) == 2 and len(got.floor_z) == 4
 
 
 def test_make_building_starts_central_and_clear_of_the_stairs():
