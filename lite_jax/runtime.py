@@ -114,7 +114,8 @@ class Explorer:
         def first(pose, origin):
             return mfw.initial_state(cell_pose(pose, origin, res), max_frames)
 
-        def frame(state, depth, labels, pose, intrinsics, origin, advance, key, decide, max_dist):
+        def frame(state, depth, labels, pose, intrinsics, origin, advance, decisions, decide, max_dist):
+            key = jax.random.fold_in(jax.random.key(seed), decisions)
             ws = state.world
             rc = cell_pose(pose, origin, res)
             moved = jnp.linalg.norm(rc[:2] - ws.pose[:2]) * res
@@ -202,14 +203,13 @@ class Explorer:
         fpg = self.mfw.config.frames_per_goal
         advance, self.applied = self.frame - self.applied, self.frame
         decide = self.decisions == 0 or (self.frame // fpg) != ((self.frame - advance) // fpg)
-        key = jax.random.fold_in(jax.random.key(self.seed), self.decisions)
         max_dist = free_ray_length(depth.shape, intrinsics, self.mfw.config.range_m,
                                    self.mfw.camera_pitch_deg)
         goal0 = None if self.last is None else self.last.goal_cell
-        self.state, stair = self._frame(self.state, jnp.asarray(depth), jnp.asarray(labels),
-                                        jnp.asarray(pose), jnp.asarray(intrinsics, jnp.float32),
-                                        jnp.asarray(self.origin), jnp.int32(advance), key,
-                                        jnp.bool_(decide), max_dist=max_dist)
+        # numpy in, converted by jit's own dispatch (no per-argument jnp.asarray on the host)
+        self.state, stair = self._frame(self.state, depth, labels, pose, np.asarray(intrinsics, np.float32),
+                                        self.origin, np.int32(advance), np.int32(self.decisions),
+                                        np.bool_(decide), max_dist=max_dist)
         self.decisions += int(decide)
         goal = np.asarray(self.state.world.goal, np.float32)
         self.last = self._decision(events, goal0 is None or not np.array_equal(goal0, goal), stair)
