@@ -196,6 +196,19 @@ def test_mesh_round_trip(buildings, tmp_path, ext, up):
         assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.06)
 
 
+def assert_same_floors_and_stairs(got, b):
+    """An imported building has the source's floor heights (2 cm) and each of its stairs: centre
+    (6 cm), floors, steps and length (10 cm)."""
+    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.02)
+    assert len(got.stair_on) == len(b.stair_on)
+    for s in range(len(b.stair_on)):
+        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
+        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
+        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
+        assert got.stair_steps[k] == b.stair_steps[s]
+        assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.1)
+
+
 def scan_like(b, rng, noise=0.01, edge=0.25, stair_edge=0.1):
     """A building's mesh as a scan sees it: one surface of small triangles (``edge`` m, stairs
     ``stair_edge`` m), every vertex jittered by ``noise`` m, and a bookshelf of eight shelves
@@ -228,14 +241,7 @@ def test_mesh_import_of_a_scan_like_mesh(buildings, tmp_path):
     with pytest.warns(UserWarning, match="scan.ply: upward faces at .* climb from floor 0 to floor 1 "
                                          "in 8 treads .* not along one axis"):
         got = load_building_mesh(tmp_path / "scan.ply", up="z", origin=b.origin, M=b.cells.shape[-1])
-    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.02)
-    assert len(got.stair_on) == len(b.stair_on)
-    for s in range(len(b.stair_on)):
-        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
-        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
-        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
-        assert got.stair_steps[k] == b.stair_steps[s]
-        assert got.stair_length[k] == pytest.approx(b.stair_length[s], abs=0.1)
+    assert_same_floors_and_stairs(got, b)
     r, c = world_to_cell(b, shelf)
     assert got.cells[0, r, c] & OCCUPIED and not got.cells[0, r, c] & STAIR
     rows, cols = np.indices(b.cells.shape[1:])
@@ -312,13 +318,7 @@ def test_mesh_import_of_a_one_sided_scan(buildings, tmp_path):
     b = buildings[3]
     surface_scan(b, np.random.default_rng(1)).export(tmp_path / "scan.ply")
     got = load_building_mesh(tmp_path / "scan.ply", origin=b.origin, M=b.cells.shape[-1])
-    np.testing.assert_allclose(got.floor_z, b.floor_z, atol=0.02)
-    assert len(got.stair_on) == len(b.stair_on)
-    for s in range(len(b.stair_on)):
-        k = np.argmin(np.linalg.norm(got.stair_centre - b.stair_centre[s], axis=1))
-        np.testing.assert_allclose(got.stair_centre[k], b.stair_centre[s], atol=0.06)
-        np.testing.assert_array_equal(got.stair_floors[k], b.stair_floors[s])
-        assert got.stair_steps[k] == b.stair_steps[s]
+    assert_same_floors_and_stairs(got, b)
     one = np.ones((3, 3), bool)
     for f in range(int(b.n_floors)):
         es, ei = (b.cells[f] & EXPLORABLE) > 0, (got.cells[f] & EXPLORABLE) > 0
