@@ -114,7 +114,7 @@ class Explorer:
         def first(pose, origin):
             return mfw.initial_state(cell_pose(pose, origin, res), max_frames)
 
-        def frame(state, depth, labels, pose, intrinsics, origin, advance, decisions, decide, max_dist):
+        def frame(state, depth, labels, pose, intrinsics, origin, advance, seed, decisions, decide, max_dist):
             key = jax.random.fold_in(jax.random.key(seed), decisions)
             ws = state.world
             rc = cell_pose(pose, origin, res)
@@ -208,8 +208,8 @@ class Explorer:
         goal0 = None if self.last is None else self.last.goal_cell
         # numpy in, converted by jit's own dispatch (no per-argument jnp.asarray on the host)
         self.state, stair = self._frame(self.state, depth, labels, pose, np.asarray(intrinsics, np.float32),
-                                        self.origin, np.int32(advance), np.int32(self.decisions),
-                                        np.bool_(decide), max_dist=max_dist)
+                                        self.origin, np.int32(advance), np.int32(self.seed),
+                                        np.int32(self.decisions), np.bool_(decide), max_dist=max_dist)
         self.decisions += int(decide)
         goal = np.asarray(self.state.world.goal, np.float32)
         self.last = self._decision(events, goal0 is None or not np.array_equal(goal0, goal), stair)
