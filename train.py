@@ -213,6 +213,9 @@ def main(argv=None):
     if not writer:
         return
     log.close()
+    if tc.eval_floors == 0:
+        print("train.eval_floors=0: no held-out comparison")
+        return
     policy = ts.policy if mesh is None else jax.tree.map(jnp.asarray, host_copy(ts.policy))
 
     # held-out comparison with the random-goal explorer on the same floors and seeds

@@ -21,13 +21,14 @@ class TrainConfig:
     goal_std_final: float = 0.0    # > 0: the goal std is not learned but annealed, geometrically, to this
     max_grad_norm: float = 0.5
     seed: int = 0
-    eval_floors: int = 16          # held-out 'val' floors for the final comparison
+    eval_floors: int = 16          # held-out 'val' floors for the final comparison; 0: none
     checkpoint_every: int = 20
     devices: int = 1               # devices the env axis is sharded over (0: all, of every host)
 
     def __post_init__(self):
         for ok, msg, key in ((self.lr > 0, "must be > 0", "lr"), (self.log_std_lr >= 0, "must be >= 0", "log_std_lr"),
                              (self.goal_std_final >= 0, "must be >= 0", "goal_std_final"),
+                             (self.eval_floors >= 0, "must be >= 0 (0: no final comparison)", "eval_floors"),
                              (self.goal_std_final == 0 or self.log_std_lr == 0,
                               "an annealed goal std (goal_std_final > 0) is not learned: leave log_std_lr at 0",
                               "log_std_lr")):

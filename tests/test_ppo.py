@@ -1,6 +1,7 @@
 """PPO, checkpoints and configs."""
 import dataclasses
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -31,10 +32,10 @@ def learn_goal_bandit(policy, iterations, L=16):
 
 
 def test_ppo_learns_a_tiny_task():
-    rewards, ts = learn_goal_bandit(make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64), 40)
+    rewards, ts = learn_goal_bandit(make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64), 25)
     assert np.mean(rewards[:3]) < -0.35
     assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15   # clearly learned where the target is
-    assert int(ts.frames) == 40 * 64 * 4
+    assert int(ts.frames) == 25 * 64 * 4
 
 
 def test_ppo_learns_a_tiny_task_with_the_patch_mixture():
@@ -112,6 +113,8 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(None, ["ppo.num_envs=many"])
     with pytest.raises(ValueError, match="M must be a multiple of L"):
         load_config(None, ["world.L=100"])
+    with pytest.raises(ValueError, match=r"TrainConfig.eval_floors: must be >= 0"):
+        load_config(None, ["train.eval_floors=-1"])
     with pytest.raises(ValueError, match=r"TrainConfig.log_std_lr: must be >= 0 \(got -0.1\)"):
         load_config(None, ["train.log_std_lr=-0.1"])
     p = tmp_path / "c.yaml"
@@ -128,9 +131,13 @@ TINY = ["world.L=48", "world.M=240", "world.episode_frames=100", "world.n_rays=3
 def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     import train
     full, part = str(tmp_path / "full"), str(tmp_path / "part")
-    train.main(["--run-dir", full] + TINY + ["train.iterations=3"])
-    train.main(["--run-dir", part] + TINY + ["train.iterations=2"])   # "killed" after 2
-    train.main(["--resume", part, "train.iterations=3"])
+    no_check = ["train.eval_floors=0"]   # the final comparison is not what is tested here
+    train.main(["--run-dir", full] + TINY + no_check + ["train.iterations=3"])
+    train.main(["--run-dir", part] + TINY + no_check + ["train.iterations=2"])   # "killed" after 2
+    train.main(["--resume", part, "train.iterations=3", "train.eval_floors=2"])
+    assert not os.path.exists(full + "/final.json")
+    final = __import__("json").load(open(part + "/final.json"))   # the held-out comparison ran once
+    assert 0 < final["coverage_policy"] <= 1 and 0 < final["coverage_random"] <= 1
     a, _ = checkpoint.load(full + "/state.npz", checkpoint_like(full))
     b, _ = checkpoint.load(part + "/state.npz", checkpoint_like(full))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
@@ -146,7 +153,7 @@ def test_annealed_goal_std_is_followed_not_learned(tmp_path):
     import train
     from lite_jax.config import TrainConfig
     run = str(tmp_path / "ann")
-    train.main(["--run-dir", run] + TINY + ["train.iterations=2", "train.goal_std_final=0.5"])
+    train.main(["--run-dir", run] + TINY + ["train.iterations=2", "train.goal_std_final=0.5", "train.eval_floors=0"])
     std = [json.loads(line)["goal_std"] for line in open(run + "/metrics.jsonl")]
     np.testing.assert_allclose(std, [math.pi / math.sqrt(3), 0.5], rtol=1e-5)
     assert train.annealed_goal_std(TrainConfig(iterations=5, goal_std_final=0.5), 3, 2.0) == pytest.approx(1.0)

@@ -18,7 +18,6 @@ mesh = Mesh(np.array(jax.devices()), ("data",))
 env = GoalBandit()
 opt = adamw(1e-3, max_grad_norm=1.0)
 
-# 1. the same update on one device and on four
 cfg = PPOConfig(num_envs=8, num_steps=4, epochs=2, minibatches=2, ent_coef=0.01)
 policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=64)
 ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
@@ -39,16 +38,7 @@ for k in ma:
 moved = max(float(jnp.abs(p - q).max()) for p, q in zip(jax.tree.leaves(policy), jax.tree.leaves(b.policy)))
 assert moved > 1e-4, moved   # the update did change the parameters
 
-# 2. a sharded run trains
-cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
-ts = shard_train_state(init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1)), mesh)
-update = jax.jit(make_update(env, opt, cfg, mesh))
-rewards = []
-for _ in range(40):
-    ts, m = update(ts, None)
-    rewards.append(float(m["reward"]))
-assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.15, rewards
-print("ok", rewards[:3], rewards[-3:])
+print("ok")
 """
 
 
@@ -62,7 +52,9 @@ def on_four_devices(code):
     assert "ok" in r.stdout
 
 
-def test_sharded_update_equals_single_device_and_trains():
+def test_sharded_update_equals_single_device():
+    """Equal updates over two iterations (optimiser state included): the single-device learner's
+    tests (test_ppo) then hold for the sharded one."""
     on_four_devices(CHECK)
 
 

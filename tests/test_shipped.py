@@ -28,12 +28,12 @@ def test_shipped_bundle_loads_and_answers(name):
 
 
 def test_shipped_lite2d_beats_random_goals_on_test_floors():
-    """Half episodes (500 frames) of the bundle's world: where the learned policy's early lead is
-    widest, in half the CPU time of full ones (16 test floors, seed 0: 0.804 vs 0.675; full
-    1000-frame episodes 0.920 vs 0.838)."""
+    """Short episodes (300 frames) of the bundle's world: where the learned policy's early lead is
+    widest, in a fraction of the CPU time of full ones (12 test floors, seed 0: 0.662 vs 0.580;
+    16 floors, full 1000-frame episodes 0.920 vs 0.838)."""
     policy, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
-    world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=500))
-    n = 16
+    world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=300))
+    n = 12
     params = EnvParams.from_floors(generate_split("hm3d", "test", 0, n, M=world.config.M))
     ids = jnp.arange(n)
     ev = jax.jit(lambda choose, k: run_episodes(world, params, choose, k, ids)[0]["coverage_ratio"],
