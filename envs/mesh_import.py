@@ -23,7 +23,8 @@
      MIN_TREAD or more, is a stair (a bookshelf's stacked shelves, or a turning stair, are not:
      left out, with a warning when they climb the whole storey). Its rectangle is the region's
      minimum rotated rectangle, lengthened by one tread at its top (the top step is flush with the
-     upper floor), its axis points up the heights. Stair cells are free and STAIR on both floors.
+     upper floor), its axis points up the heights. Stair cells are free and STAIR on both floors;
+     a RING-cell railing walls each stair on both floors but at the end at that floor's height.
   5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
   Floors that no stair found joins to floor 0 are named in a warning (an episode cannot reach them).
 Every problem raises FloorError naming the file and what was expected.
@@ -35,7 +36,7 @@ import numpy as np
 import shapely
 import trimesh
 
-from envs.building import STAIR, Building, make_building, rect_mask
+from envs.building import RING, STAIR, Building, make_building, rect_mask
 from envs.floor import AGENT_RADIUS, CELL_SIZE, OCCUPIED, OUTSIDE, FloorError, _shift_any, disk_offsets
 
 AXES = "xyz"
@@ -253,6 +254,20 @@ def find_stairs(mesh, floor_z, path="mesh", margin=(0.05, 0.15)):
     return stairs
 
 
+def railing(st, lower, origin, resolution, M):
+    """bool [M, M]: a wall RING cells thick around a stair on one of its floors, open only at the
+    end at that floor's height (the entrance on the lower floor, the exit on the upper): a scan's
+    railing is inside the stair's rectangle (cleared with it) or missing, and an agent must not
+    step onto a flight from its side, nor from the upper floor onto its foot."""
+    t, axis = RING * resolution, np.asarray(st["axis"], float)
+    centre, length, width = np.array([st["x"], st["y"]], float), st["length"], st["width"]
+    out = -1.0 if lower else 1.0
+    ring = rect_mask(centre, axis, length + 2 * t, width + 2 * t, origin, resolution, M) & \
+        ~rect_mask(centre, axis, length, width, origin, resolution, M)
+    end = centre + out * axis * (length + t) / 2
+    return ring & ~rect_mask(end, axis, t + resolution, width, origin, resolution, M)
+
+
 def z_up_mesh(path, up):
     """(the mesh of ``path`` turned to z up, the up it was read with: a key of TO_Z_UP)."""
     mesh = read_mesh(path)
@@ -307,6 +322,7 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
             if f in st["floors"]:
                 stair |= rect_mask((st["x"], st["y"]), st["axis"], st["length"], st["width"],
                                    origin, resolution, M)
+                occ |= railing(st, f == st["floors"][0], origin, resolution, M)
         occ &= ~stair
         cells[f] = np.where(occ, OCCUPIED, np.where(floor_mask[f] | stair, 0, OUTSIDE))
         cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)

@@ -341,6 +341,36 @@ def test_mesh_floor_no_stair_reaches_is_named(buildings, tmp_path):
     assert len(got.stair_on) == 2 and len(got.floor_z) == 4
 
 
+def open_stair_mesh():
+    """Two 10 m floors 3 m apart joined by a straight stair in open space, with no railing: 12
+    steps (x 2 -> 6 m, y 4 -> 5 m) under a hole in the upper slab, which surrounds it."""
+    box = lambda ext, c: trimesh.creation.box(ext, trimesh.transformations.translation_matrix(c))
+    parts = [box((10, 10, 0.2), (5, 5, -0.1)), box((10, 4, 0.2), (5, 2, 2.9)), box((10, 5, 0.2), (5, 7.5, 2.9)),
+             box((2, 1, 0.2), (1, 4.5, 2.9)), box((4, 1, 0.2), (8, 4.5, 2.9))]
+    parts += [box((1 / 3, 1.0, 0.25 * (i + 1)), (2 + (i + 0.5) / 3, 4.5, 0.125 * (i + 1))) for i in range(12)]
+    for z in (1.4, 4.4):
+        parts += [box((10, 0.1, 2.8), (5, 0.05, z)), box((10, 0.1, 2.8), (5, 9.95, z)),
+                  box((0.1, 10, 2.8), (0.05, 5, z)), box((0.1, 10, 2.8), (9.95, 5, z))]
+    return trimesh.util.concatenate(parts)
+
+
+def test_mesh_stair_is_entered_only_at_its_floors_end(tmp_path):
+    """An imported stair with nothing beside it is walled on both floors but at the end at that
+    floor's height: from the lower floor only its foot, from the upper floor only its top (a step
+    onto its side, or down onto its foot from the slab above, would change floors mid-air)."""
+    open_stair_mesh().export(tmp_path / "open.ply")
+    b = load_building_mesh(tmp_path / "open.ply", up="z")
+    assert len(b.stair_on) == 1 and list(b.stair_floors[0]) == [0, 1]
+    cell = lambda x, y: tuple(world_to_cell(b, np.array([x, y])))
+    blocked = lambda f, x, y: bool(b.cells[f][cell(x, y)] & BLOCKED)
+    for f in (0, 1):
+        assert blocked(f, 4.0, 5.08) and blocked(f, 4.0, 3.92)            # its sides
+        assert b.cells[f][cell(4.0, 4.5)] & NAVIGABLE                       # its middle is reached
+    assert not blocked(0, 1.9, 4.5) and blocked(0, 6.08, 4.5)              # lower floor: foot open, top closed
+    assert blocked(1, 1.92, 4.5) and not blocked(1, 6.1, 4.5)              # upper floor: foot closed, top open
+    assert b.cells[0][cell(1.5, 4.5)] & NAVIGABLE and b.cells[1][cell(6.5, 4.5)] & NAVIGABLE
+
+
 def test_make_building_starts_central_and_clear_of_the_stairs():
     cells = np.full((1, 64, 64), OUTSIDE, np.uint8)
     cells[0, 8:56, 8:56] = 0                                   # a 2.4 m room, no stairs
