@@ -21,7 +21,8 @@ attempt and after ``max_fails`` is unreachable; a floor with nothing left but tr
 routes through them to the nearest floor with work left; GoingToStair with no stair to go to is
 AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
 OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
-seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it;
+seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it
+(the agent stays OnStair within match_margin past the refitted entrance end);
 stair cells close together are one stair and, where the stair's heights are known (a depth
 camera's points, ``stair_z``) and rise, its run is along their gradient (``fit_rectangle``);
 a non-finite pose leaves the topology as it was (``pose_ok``
@@ -232,6 +233,16 @@ def inside_rectangle(p, rect, margin):
     """Whether point p (row, col) lies in the rectangle(s) grown by ``margin``."""
     along, across = along_across(p, rect.centre, rect.axis)
     return (jnp.abs(along) <= rect.half_len + margin) & (jnp.abs(across) <= rect.half_wid + margin)
+
+
+def on_climbed_stair(p, rect, entrance, margin, foot_margin):
+    """OnStair's e_on_stair: p within the stair's rectangle grown by ``margin``, and by
+    ``foot_margin`` past its entrance end (a refit from the foot can move that end past an
+    agent that was on the old rectangle's margin, before it steps on)."""
+    along, across = along_across(p, rect.centre, rect.axis)
+    a = along * entrance                                       # > 0 towards the entrance
+    return (jnp.abs(across) <= rect.half_wid + margin) & (a >= -rect.half_len - margin) & \
+        (a <= rect.half_len + jnp.maximum(margin, foot_margin))
 
 
 def entrance_side(rc, centre, axis):
@@ -564,7 +575,9 @@ class FloorStairTopology:
         k_star = choose_stair(topo, rc, c.stair_hysteresis)
         rects = edge_rects(topo)
         at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
-        e_on_stair = jnp.where(on, (topo.stair >= 0) & inside_rectangle(rc, at(topo.stair), c.on_stair_margin),
+        climbed = jnp.maximum(topo.stair, 0)
+        e_on_stair = jnp.where(on, (topo.stair >= 0) & on_climbed_stair(rc, at(topo.stair), topo.entrance[climbed],
+                                                                        c.on_stair_margin, c.match_margin),
                                (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin))
         cond1 = exploring & f_done & ~all_visited
         cond4 = exploring & f_done & all_visited

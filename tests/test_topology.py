@@ -318,6 +318,27 @@ def test_stair_seen_as_a_corner_is_refitted_from_its_foot():
     assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
 
 
+def test_refit_at_the_foot_keeps_the_agent_on_the_stair():
+    """OnStair entered on the margin of a skewed part's rectangle, which reaches past the true
+    foot: the refit from there moves the entrance end past the agent, which must stay OnStair
+    (it once left at once, and the climb that never began counted a failed attempt)."""
+    rr, cc = np.mgrid[:M, :M]
+    corner = STAIR & ((cc - 20) + 3 * (rr - 30) <= 12)
+    s = Script().frame(15, 15, cov=0.5, stair=corner, times=3).frame(15, 15, cov=0.96)
+    s.frame(32, 18.5, gain=False)                                 # 1.5 cells before the true foot (col 20)
+    assert s.states[-1] == OS
+    s.frame(32, 18.5, stair=STAIR, gain=False)                    # the refit: foot at col 20, margin 1
+    assert s.states[-1] == OS and float(s.topo.entrance[0]) == -1
+    np.testing.assert_allclose(s.goal()[0], [32, 28 + 8 + 5], atol=1e-3)
+    for c_ in np.arange(19.5, 40.6, 1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
+    assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR, times=3).frame(15, 15, cov=0.96)
+    s.frame(32, 19.5, gain=False).frame(32, 19.5 - CFG.match_margin - 0.5, gain=False)
+    assert s.states[-1] == EF                                     # walking away from the foot still leaves
+
+
 def test_stair_seen_skewed_is_refitted_while_climbing():
     """A depth camera beside a flight sees a wedge of it; the wedge's moments give a skewed axis
     and no refit happens at the foot (nothing new is seen there). On the flight, above the floor,
@@ -499,12 +520,12 @@ def test_climb_that_changes_no_floor():
     s = Script().frame(15, 15, stair=STAIR).frame(15, 15, cov=0.99)
     s.frame(32, 19.5, gain=False)
     assert s.states[-1] == OS
-    s.frame(32, 17, gain=False)                                   # back out through the entrance
+    s.frame(32, 15, gain=False)               # back out through the entrance, past match_margin
     assert s.states[-1] == EF and int(s.topo.arriving) == 0
-    s.frame(32, 17, gain=False, times=CFG.arrive_frames)
+    s.frame(32, 15, gain=False, times=CFG.arrive_frames)
     t = s.topo
     assert int(t.fails[0]) == 1 and int(t.arriving) == -1 and int(t.seen.sum()) == 1
-    s.frame(32, 17, gain=False)
+    s.frame(32, 15, gain=False)
     assert s.states[-1] == GTS and int(s.topo.target) == 0         # and tries again
 
 
