@@ -404,7 +404,7 @@ class FloorStairTopology:
         on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
         topo = self._map(topo, belief, stair_obs, stair_z, on_floor)
         topo = self._grow_edges(topo, on_floor, pose[:2])
-        topo = self._grow_climbed(topo, stair_obs, stair_z)
+        topo = self._grow_climbed(topo, stair_obs, stair_z, on_floor)
         topo = self._transition(topo, pose[:2], coverage)
         return replace(topo, frame=topo.frame + 1, pose=pose, pose_ok=jnp.bool_(True),
                        frames_in_state=jnp.where(topo.state == state0, topo.frames_in_state + 1, 0))
@@ -513,7 +513,7 @@ class FloorStairTopology:
 
         return jax.lax.cond(may, grow, lambda t: t, topo)
 
-    def _grow_climbed(self, topo, stair_obs, stair_z):
+    def _grow_climbed(self, topo, stair_obs, stair_z, on_floor):
         """OnStair: the stair being climbed is refitted to the cells seen of it, those of the floor
         left inside its rectangle (grown by match_margin) and those seen from on it in its strip
         (the rectangle's width grown by match_margin, past its entrance end): the axis and width
@@ -524,8 +524,10 @@ class FloorStairTopology:
         mid-flight and the goal past the far end would lie on the flight. The rectangle never
         shrinks (the agent entered it: its old ends and width are kept where the cells seen reach
         less far), the entrance stays on the side it was, and an axis more than 45 degrees off
-        the old one (a short part seen, as wide as long) is not taken."""
-        on = (topo.state == ON_STAIR) & (topo.stair >= 0)
+        the old one (a short part seen, as wide as long) is not taken. Only once z has left the
+        floor: at the foot the floor's stair map refits it (``_grow_edges``), one component per
+        stair, where the strip of a part seen skewed would reach across a stair beside it."""
+        on = (topo.state == ON_STAIR) & (topo.stair >= 0) & ~on_floor
         return jax.lax.cond(on, lambda t: self._refit_climbed(t, stair_obs, stair_z), lambda t: t, topo)
 
     def _refit_climbed(self, topo, stair_obs, stair_z):

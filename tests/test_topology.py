@@ -339,6 +339,33 @@ def test_refit_at_the_foot_keeps_the_agent_on_the_stair():
     assert s.states[-1] == EF                                     # walking away from the foot still leaves
 
 
+def test_a_stair_beside_the_part_seen_is_not_taken_in_at_the_foot():
+    """OnStair at the foot (z at the floor) of a part seen skewed: its climb strip points at
+    another stair, a separate component; that stair is not taken into the climbed one (it once
+    was, and the rectangle then spanned both for good, a goal no climb reached). The floor's
+    stair map refits the climbed stair once it is in sight, and the climb goes as before."""
+    rr, cc = np.mgrid[:M, :M]
+    part = STAIR & ((cc - 20) + (rr - 30) <= 5)                   # a skewed corner of the foot
+    other = np.zeros((M, M), bool)
+    other[18:22, 36:50] = True                                    # 8 rows away, on the strip's line
+    s = Script().frame(15, 15, cov=0.5, stair=part, times=3).frame(15, 15, cov=0.96)
+    c0 = np.asarray(s.topo.centre[0])
+    s.frame(float(c0[0]), float(c0[1]), gain=False)
+    assert s.states[-1] == OS
+    s.frame(float(c0[0]), float(c0[1]), stair=part | other, gain=False, times=2)
+    t = s.topo
+    assert int(t.valid.sum()) == 2 and not np.asarray(t.climb_map).any()
+    np.testing.assert_allclose(t.centre[0], c0, atol=1e-3)        # the other stair is an edge of its own
+    s.frame(32, 19.5, stair=STAIR | other, gain=False)
+    t = s.topo
+    assert s.states[-1] == OS and abs(abs(float(t.axis[0, 1])) - 1) < 1e-5
+    np.testing.assert_allclose(t.centre[0], [32, 28], atol=1e-4)
+    for c_ in np.arange(20.5, 40.6, 1.0):
+        s.frame(32, c_, z=3.0 * np.clip((c_ - 19.5) / 17, 0, 1), gain=False)
+    s.frame(32, 40, z=3.0, gain=False, times=CFG.floor_confirm)
+    assert s.states[-1] == EF and int(s.topo.floor) == 1 and int(s.topo.fails[0]) == 0
+
+
 def test_stair_seen_skewed_is_refitted_while_climbing():
     """A depth camera beside a flight sees a wedge of it; the wedge's moments give a skewed axis
     and no refit happens at the foot (nothing new is seen there). On the flight, above the floor,
