@@ -1,5 +1,6 @@
 """PPO, checkpoints and configs."""
 import dataclasses
+import json
 import math
 import os
 
@@ -136,20 +137,19 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     train.main(["--run-dir", part] + TINY + no_check + ["train.iterations=2"])   # "killed" after 2
     train.main(["--resume", part, "train.iterations=3", "train.eval_floors=2"])
     assert not os.path.exists(full + "/final.json")
-    final = __import__("json").load(open(part + "/final.json"))   # the held-out comparison ran once
+    final = json.load(open(part + "/final.json"))   # the held-out comparison ran once
     assert 0 < final["coverage_policy"] <= 1 and 0 < final["coverage_random"] <= 1
     a, _ = checkpoint.load(full + "/state.npz", checkpoint_like(full))
     b, _ = checkpoint.load(part + "/state.npz", checkpoint_like(full))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         assert np.array_equal(np.asarray(x), np.asarray(y))
     lines = open(part + "/metrics.jsonl").read().splitlines()
-    assert [int(__import__("json").loads(l)["iteration"]) for l in lines] == [1, 2, 3]
+    assert [int(json.loads(l)["iteration"]) for l in lines] == [1, 2, 3]
 
 
 def test_annealed_goal_std_is_followed_not_learned(tmp_path):
     """train.goal_std_final: every rollout samples at the scheduled std (geometric, first to last
     iteration) and the saved policy's log_std is the last one's, untouched by Adam."""
-    import json
     import train
     from lite_jax.config import TrainConfig
     run = str(tmp_path / "ann")
@@ -169,7 +169,6 @@ def test_annealed_goal_std_is_followed_not_learned(tmp_path):
 
 def checkpoint_like(run_dir):
     """A TrainState of the run's shapes, to load a state checkpoint into."""
-    import json
     from envs.world import EnvParams, World
     from lite_jax.config import load_config
     from envs.procedural import generate_split
