@@ -146,6 +146,29 @@ def crop(a, tl, size, fill):
     return out
 
 
+def observe_maps(belief, pose, L, G, agent_cells):
+    """The 8 x L x L stacked map m_t: the local L x L window round the agent, then the G x G global
+    window (the map in its middle when the map is no larger, else round the agent inside the
+    map), each flag max-pooled over (G / L)^2 blocks; a channel per flag and the agent's disk."""
+    M, k = belief.shape[0], G // L
+    r0, c0 = int(math.floor(pose[0])), int(math.floor(pose[1]))
+    if M <= G:
+        gtl = ((M - G) // 2, (M - G) // 2)
+    else:
+        gtl = tuple(min(max(v - G // 2, 0), M - G) for v in (r0, c0))
+    out = []
+    for tl, size, step, radius in (((r0 - L // 2, c0 - L // 2), L, 1, max(agent_cells, 1.0)),
+                                   (gtl, G, k, max(agent_cells, k))):
+        m = crop(belief, tl, size, 0)
+        blocks = m.reshape(L, step, L, step)
+        flags = [np.bitwise_or.reduce(np.bitwise_or.reduce(blocks & f, axis=3), axis=1) > 0
+                 for f in (OBSTACLE, EXPLORED, VISITED)]
+        centre = (np.arange(L) + 0.5) * step
+        pos = (centre[:, None] + tl[0] - pose[0]) ** 2 + (centre[None, :] + tl[1] - pose[1]) ** 2 <= radius ** 2
+        out += [flags[0], flags[1], pos, flags[2]]
+    return np.stack(out).astype(np.uint8), np.array(gtl)
+
+
 def coarse_blocked(obstacle, stride, offsets):
     h, w = obstacle.shape
     pooled = obstacle.reshape(h // stride, stride, w // stride, stride).any(axis=(1, 3))

@@ -31,6 +31,8 @@ class WorldConfig:
     """Every constant of the world, spelled as in the paper where it has a name there."""
     L: int = 240                  # local map size L (cells); paper: 240
     M: int = 480                  # global map size M (cells); paper: 480
+    G: int = 0                    # global map the policy observes (cells): the G x G window of the
+                                  # M x M map (``global_top_left``); 0: G = M, the paper's
     cell_size: float = 0.05       # m per cell; paper: 0.05
     frames_per_goal: int = 25     # low-level steps per global goal; paper: 25
     episode_frames: int = 1000    # frames per episode (40 decisions); paper: 1000
@@ -54,6 +56,7 @@ class WorldConfig:
     def __post_init__(self):
         checks = [
             (self.L > 0 and self.M % self.L == 0, "M must be a multiple of L", "M"),
+            (self.G >= 0 and self.G % self.L == 0, "G must be 0 or a multiple of L", "G"),
             (self.L % self.plan_stride == 0, "L must be a multiple of plan_stride", "plan_stride"),
             (self.episode_frames % self.frames_per_goal == 0,
              "episode_frames must be a multiple of frames_per_goal", "episode_frames"),
@@ -69,6 +72,18 @@ class WorldConfig:
     @property
     def decisions_per_episode(self):
         return self.episode_frames // self.frames_per_goal
+
+    @property
+    def observed_global(self):
+        """G, the observed global map's size in cells (M when G is 0)."""
+        return self.G or self.M
+
+
+def trained_world(fields):
+    """A saved world config (dict) with G set to what its policy observed in training: G, or the
+    M it was trained at (configs from before G, or G = 0, observed the whole M x M map). Loading a
+    checkpoint with this keeps the global channels at the trained scale when M is overridden."""
+    return dict(fields, G=int(fields.get("G") or fields.get("M", WorldConfig.M)))
 
 
 @pytree_dataclass
@@ -93,6 +108,7 @@ class Observation:
                               # trail) then the same four of the global map max-pooled to L x L
     orientation: jnp.ndarray  # int32 [] heading in 5-degree bins, 0..71
     window: jnp.ndarray       # int32 [2] top-left (row, col) of the local map in the global map
+    global_window: jnp.ndarray  # int32 [2] top-left (row, col) of the observed G x G global map
 
 
 @pytree_dataclass
@@ -139,27 +155,39 @@ class World:
     def local_top_left(self, pose):
         return jnp.floor(pose[:2]).astype(jnp.int32) - self.config.L // 2
 
+    def global_top_left(self, pose):
+        """Top-left cell of the G x G global map the policy observes: the M x M map itself when
+        G = M; a smaller map in its middle (cells outside it unknown: a floor on a small grid
+        looks as on the training grid); a larger one's G x G window round the agent, kept inside
+        the map."""
+        M, G = self.config.M, self.config.observed_global
+        if M <= G:
+            return jnp.full(2, (M - G) // 2, jnp.int32)
+        return jnp.clip(jnp.floor(pose[:2]).astype(jnp.int32) - G // 2, 0, M - G)
+
     def observe(self, state):
         c = self.config
-        L, k = c.L, c.M // c.L
+        L, G = c.L, c.observed_global
+        k = G // L
         b = state.belief
         tl = self.local_top_left(state.pose)
+        gtl = self.global_top_left(state.pose)
         local = frontier.crop(b, tl, L, 0)
         # the agent's current position: a disk of its radius
         rr = jnp.arange(L, dtype=jnp.float32)[:, None] + 0.5
         cc = jnp.arange(L, dtype=jnp.float32)[None, :] + 0.5
         pos_local = (rr + tl[0] - state.pose[0]) ** 2 + (cc + tl[1] - state.pose[1]) ** 2 \
             <= max(self.agent_cells, 1.0) ** 2
-        pos_global = (rr * k - state.pose[0]) ** 2 + (cc * k - state.pose[1]) ** 2 \
+        pos_global = (rr * k + gtl[0] - state.pose[0]) ** 2 + (cc * k + gtl[1] - state.pose[1]) ** 2 \
             <= max(self.agent_cells, k) ** 2
-        pooled = _or_pool(b, k)
+        pooled = _or_pool(b if G == c.M else frontier.crop(b, gtl, G, 0), k)
 
         def chans(m, pos):
             return [(m & OBSTACLE) > 0, (m & EXPLORED) > 0, pos, (m & VISITED) > 0]
         maps = jnp.stack(chans(local, pos_local) + chans(pooled, pos_global)).astype(jnp.uint8)
         yaw = jnp.mod(state.pose[2], 2 * jnp.pi)
         orient = jnp.floor(yaw / (2 * jnp.pi) * ORIENTATION_BINS).astype(jnp.int32) % ORIENTATION_BINS
-        return Observation(maps=maps, orientation=orient, window=tl)
+        return Observation(maps=maps, orientation=orient, window=tl, global_window=gtl)
 
     def coverage(self, state, params):
         cells = params.floors.cells[state.floor_id]

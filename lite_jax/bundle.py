@@ -9,7 +9,7 @@
   policy, spec = load_bundle("OUT_DIR")
   head, log_std, value = policy(maps, orientation)       # one observation, as in training
   u = goal_distribution(policy).sample(key, head, log_std)
-  action = goal_action(policy, u, window, world_config)   # (x, y) in the local map's frame
+  action = goal_action(policy, u, obs, world_config)      # (x, y) in the local map's frame
 
 Loading needs the architectures (lite_jax.policies), not the training code nor its config.
 safetensors is written and read here by hand (8-byte little-endian header length, a JSON header
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.world import ORIENTATION_BINS
+from envs.world import ORIENTATION_BINS, trained_world
 from lite_jax import checkpoint
 from lite_jax.nn import param_count
 from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
@@ -60,7 +60,8 @@ ACTION_MIXTURE = dict(    # lite2d_mixture (policies.PatchMixture)
 def action_spec(policy):
     """bundle.json's "action": how ``policy``'s outputs become a goal (local or global map)."""
     spec = ACTION_MIXTURE if goal_distribution(policy) is PatchMixture else ACTION
-    where = (dict(map="global M x M map", S="M", origin="") if getattr(policy, "global_goal", False)
+    where = (dict(map="observed G x G global map", S="G", origin="the global window's top-left cell + ")
+             if getattr(policy, "global_goal", False)
              else dict(map="local L x L map", S="L", origin="floor(agent (row, col)) - L // 2 + "))
     return {k: v.format(**where) if isinstance(v, str) else v for k, v in spec.items()}
 
@@ -205,6 +206,25 @@ def _version(package):
         return None
 
 
+def observation_spec(world):
+    """The bundle's "observation": what the policy sees, for a runtime that builds it itself."""
+    L = int(world["L"])
+    return {
+        "L": L, "M": int(world["M"]), "G": int(world.get("G") or world["M"]), "cell_size": world["cell_size"],
+        "maps": f"uint8 [{N_CHANNELS}, L, L] in {{0, 1}}, arrays [row, col], rows grow with world y",
+        "channels": CHANNELS,
+        "local": "the L x L window of the global map whose top-left cell is "
+                 "floor(agent (row, col)) - L // 2; cells outside the global map are 0",
+        "global": "the G x G window of the M x M global map, each flag max-pooled over (G / L) x "
+                  "(G / L) blocks: the map itself where M = G; where M < G the map in its middle "
+                  "(top-left cell (M - G) // 2), cells outside it 0; where M > G the window whose "
+                  "top-left cell is floor(agent (row, col)) - G // 2, clipped to [0, M - G]",
+        "orientation": f"int32 [] = floor((yaw mod 2 pi) / 2 pi * {ORIENTATION_BINS}), "
+                       "yaw from +col towards +row",
+        "orientation_bins": ORIENTATION_BINS,
+    }
+
+
 def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
     """Write a bundle of ``policy`` (built by ``make_policy(name, key, L, **init_kwargs)``).
     ``meta`` is a checkpoint's metadata as train.py writes it ({"iteration", "frames",
@@ -218,17 +238,7 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
     spec = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "policy": name, "init_kwargs": init_kwargs, "parameters": param_count(policy),
-        "observation": {
-            "L": L, "M": int(world["M"]), "cell_size": world["cell_size"],
-            "maps": f"uint8 [{N_CHANNELS}, L, L] in {{0, 1}}, arrays [row, col], rows grow with world y",
-            "channels": CHANNELS,
-            "local": "the L x L window of the global map whose top-left cell is "
-                     "floor(agent (row, col)) - L // 2; cells outside the global map are 0",
-            "global": "the M x M global map, each flag max-pooled over (M / L) x (M / L) blocks",
-            "orientation": f"int32 [] = floor((yaw mod 2 pi) / 2 pi * {ORIENTATION_BINS}), "
-                           "yaw from +col towards +row",
-            "orientation_bins": ORIENTATION_BINS,
-        },
+        "observation": observation_spec(world),
         "action": action_spec(policy),
         "world": world,
         "training": {"iteration": meta.get("iteration"), "frames": meta.get("frames"),
@@ -308,7 +318,8 @@ def load_any(path):
         path = os.path.join(path, "policy.npz")   # a run directory of train.py
     if os.path.isdir(path) or path.endswith(BUNDLE_JSON):
         policy, spec = load_bundle(path)
-        return spec["policy"], policy, spec["world"], spec.get("training", {}).get("preset") or "hm3d"
+        preset = spec.get("training", {}).get("preset") or "hm3d"
+        return spec["policy"], policy, trained_world(spec["world"]), preset
     meta = checkpoint.load_meta(path)
     if not meta:
         raise ValueError(f"{path}.json: missing; train.py writes this metadata (policy, config) "
@@ -318,4 +329,4 @@ def load_any(path):
         raise ValueError(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
     world = meta["config"]["world"]
     policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), int(world["L"])))
-    return name, policy, world, meta["config"]["train"]["preset"]
+    return name, policy, trained_world(world), meta["config"]["train"]["preset"]

@@ -3,12 +3,12 @@
 Every policy maps ONE observation to (head, log_std [2], value []), head the mean [2] of a
 ``SquashedNormal`` (every policy but lite2d_mixture) or the patch logits [P^2] of a ``PatchMixture``:
   maps:        uint8 [8, L, L] in {0, 1}: local (obstacle, explored, position, trail), then the same
-               four of the global map max-pooled to L x L (envs.world.Observation); cast to the
-               parameters' dtype (float32).
+               four of the observed G x G global map max-pooled to L x L (envs.world.Observation);
+               cast to the parameters' dtype (float32).
   orientation: int32 [] heading in 5-degree bins, 0..71.
 The action a_t is a global goal (x, y) = (col, row) in the local L x L map (lite2d_global: in
-the global M x M map; ``goal_action`` writes either in the local map's frame). The policy gives a
-diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
+the observed G x G global map; ``goal_action`` writes either in the local map's frame). The policy
+gives a diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
 sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO
 takes the log-prob (``normal_log_prob``) of u, not of the squashed goal, so no change-of-variables
 term is needed. log_std is a learnable, state-independent vector (PPO convention), initialised
@@ -110,14 +110,15 @@ def goal_distribution(policy):
     return PatchMixture if getattr(policy, "mixture", False) else SquashedNormal
 
 
-def goal_action(policy, u, window, config):
+def goal_action(policy, u, obs, config):
     """The action (x, y) in local-map cells of pre-squash samples u [..., 2]: the point u places
-    in the local L x L map or, for a global-goal policy, in the global M x M map, then written in
-    the local map's frame (``window`` [..., 2]: its top-left (row, col), Observation.window), so
-    it may lie beyond the local map."""
+    in the local L x L map or, for a global-goal policy, in the observed G x G global map
+    (``obs.global_window``), then written in the local map's frame (``obs.window``: its top-left
+    (row, col)), so it may lie beyond the local map."""
     dist = goal_distribution(policy)
     if getattr(policy, "global_goal", False):
-        return dist.goal(u, config.M) - window[..., ::-1].astype(jnp.float32)
+        shift = obs.global_window[..., ::-1] - obs.window[..., ::-1]
+        return dist.goal(u, config.observed_global) + shift.astype(jnp.float32)
     return dist.goal(u, config.L)
 
 

@@ -104,7 +104,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             dist = goal_distribution(ts.policy)
             u = jax.vmap(dist.sample)(env_keys(k_act), head, log_std)
             logp = dist.log_prob(head, log_std, u)
-            goal = goal_action(ts.policy, u, obs.window, world.config)
+            goal = goal_action(ts.policy, u, obs, world.config)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],

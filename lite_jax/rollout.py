@@ -64,7 +64,7 @@ def policy_goals(policy, config, std_scale=1.0):
 
     def choose(key, obs):
         head, log_std, _ = jax.vmap(policy)(obs.maps, obs.orientation)
-        return goal_action(policy, dist.sample(key, head, log_std, std_scale), obs.window, config)
+        return goal_action(policy, dist.sample(key, head, log_std, std_scale), obs, config)
     return choose
 
 

@@ -46,7 +46,7 @@ from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
 from envs.multifloor import MultiFloorWorld, cell_pose, world_xy
 from envs.pytree import replace
 from envs.semantic_map import depth_to_points, free_ray_length
-from envs.world import WorldConfig
+from envs.world import WorldConfig, trained_world
 from lite_jax.explorers import BASELINES
 from lite_jax.topology import STATES
 
@@ -141,7 +141,7 @@ class Explorer:
         from lite_jax.bundle import load_bundle
         policy, spec = load_bundle(path)
         fields = {f.name for f in dataclasses.fields(WorldConfig)}
-        world = WorldConfig(**{k: v for k, v in spec.get("world", {}).items() if k in fields})
+        world = WorldConfig(**{k: v for k, v in trained_world(spec.get("world", {})).items() if k in fields})
         if explorer is not None:
             return cls(world, explorer, **kw)
         return cls(world, policy=policy, **kw)

@@ -45,7 +45,8 @@ class GoalBandit:
     def _obs(self, target):
         L = self.config.L
         maps = jnp.zeros((8, L, L), jnp.uint8).at[1, target[1], target[0]].set(1)
-        return Observation(maps=maps, orientation=jnp.int32(0), window=jnp.zeros(2, jnp.int32))
+        return Observation(maps=maps, orientation=jnp.int32(0), window=jnp.zeros(2, jnp.int32),
+                           global_window=jnp.zeros(2, jnp.int32))
 
     def reset(self, key, params):
         t = jax.random.randint(key, (2,), 2, self.config.L - 2)

@@ -74,14 +74,14 @@ def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
     policy, meta = make_policy("lite2d_global", jax.random.key(4), L), _meta("lite2d_global")
     meta["config"]["train"] = {"preset": "small"}
     action = save_bundle(policy, "lite2d_global", meta, str(tmp_path / "bundle"))["action"]
-    assert "in the global M x M map = sigmoid(u) * M" in action["convention"]
-    assert action["global_goal"] == "(row, col) = (y, x)"
+    assert "in the observed G x G global map = sigmoid(u) * G" in action["convention"]
+    assert action["global_goal"] == "(row, col) = the global window's top-left cell + (y, x)"
     os.makedirs(tmp_path / "run")
     checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, meta)
     for path in ("bundle", "bundle/bundle.json", "run", "run/policy.npz"):
         name, back, world, _ = load_any(str(tmp_path / path))
         assert name == "lite2d_global" and back.global_goal and world["M"] == 2 * L
-        _same(policy, back)
+        assert world["G"] == 2 * L      # saved without G: observed its training M        _same(policy, back)
     with pytest.raises(BundleError, match="nothing.*does not exist"):
         load_any(str(tmp_path / "nothing"))
     checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, dict(meta, policy="lite3d"))

@@ -9,8 +9,8 @@ import pytest
 from envs import floor as fl
 from envs import frontier, planner, reference
 from envs.reference import NumpyWorld
-from envs.sensor import EXPLORED, OBSTACLE
-from envs.world import EnvParams, World, WorldConfig
+from envs.sensor import EXPLORED, OBSTACLE, VISITED
+from envs.world import EnvParams, EnvState, World, WorldConfig
 from lite_jax.policies import goal_action, make_policy
 from tests.helpers import box_floor
 
@@ -150,9 +150,9 @@ def test_goals_reach_past_the_local_map_only_within_the_global_map(bank):
     u = jnp.asarray(np.random.default_rng(1).normal(size=(20, 2)), jnp.float32)
     goals = {}
     for name, state in (("here", s), ("corner", corner)):
-        window = jax.jit(world.observe)(state).window
+        obs = jax.jit(world.observe)(state)
         for p in (glob, local):
-            goals[name, p.global_goal] = np.asarray(to_goal(state, goal_action(p, u, window, CFG)))
+            goals[name, p.global_goal] = np.asarray(to_goal(state, goal_action(p, u, obs, CFG)))
     want = np.asarray(jax.nn.sigmoid(u) * CFG.M)[:, ::-1]
     np.testing.assert_allclose(goals["here", True], want, atol=1e-3)
     np.testing.assert_allclose(goals["corner", True], want, atol=1e-3)
@@ -189,3 +189,60 @@ def test_depth_noise_changes_the_map_but_keeps_the_invariants(bank):
             assert cells[int(s.floor_id), int(s.pose[0]), int(s.pose[1])] & fl.NAVIGABLE
         beliefs.append(np.asarray(s.belief))
     assert (beliefs[0] != beliefs[1]).sum() > 0
+
+
+def _state_at(belief, pose, world):
+    P = world.P
+    return EnvState(floor_id=jnp.int32(0), pose=jnp.asarray(pose, jnp.float32), belief=jnp.asarray(belief),
+                    field=jnp.zeros((P, P), jnp.float32), bumped=jnp.zeros((P, P), bool),
+                    window=world.local_top_left(jnp.asarray(pose, jnp.float32)), goal=jnp.zeros(2),
+                    frame=jnp.int32(0), path_length=jnp.float32(0), explored=jnp.int32(0),
+                    covered=jnp.int32(0))
+
+
+@pytest.mark.parametrize("M,G", [(96, 0), (48, 96), (192, 96)])
+def test_observation_matches_numpy_on_every_global_window(M, G):
+    """The stacked map m_t (local window, then the observed G x G global map pooled) equals the
+    numpy reference's, G = M (the paper's), a smaller map than G and a larger one, agents in the
+    middle and at the map's edges."""
+    world = World(dataclasses.replace(CFG, M=M, G=G))
+    rng = np.random.default_rng(M + G)
+    belief = (rng.random((M, M)) < 0.3) * EXPLORED | (rng.random((M, M)) < 0.1) * OBSTACLE
+    belief = belief.astype(np.uint8)
+    belief[rng.integers(0, M, 20), rng.integers(0, M, 20)] |= VISITED
+    observe = jax.jit(world.observe)
+    for pose in ([M / 2, M / 2, 0.3], [1.5, M - 2.2, 2.0], [M - 0.5, 3.7, -1.0], rng.uniform(0, M, 3)):
+        obs = observe(_state_at(belief, pose, world))
+        want, gtl = reference.observe_maps(belief, np.asarray(pose, np.float64), CFG.L, G or M, world.agent_cells)
+        np.testing.assert_array_equal(np.asarray(obs.global_window), gtl)
+        assert (np.asarray(obs.maps) != want).sum() <= 2          # float32 vs float64 at a disk's rim
+
+
+def test_a_floor_on_a_smaller_grid_looks_as_on_the_training_grid():
+    """With G = the training M, a floor on a grid half as large gives the policy the observation of
+    the same floor in the middle of the training grid (the global channels at the trained scale),
+    and a global goal lands on the same cell of the floor."""
+    small, big = (World(dataclasses.replace(CFG, M=m, G=96)) for m in (48, 96))
+    rng = np.random.default_rng(3)
+    belief = ((rng.random((48, 48)) < 0.4) * EXPLORED | (rng.random((48, 48)) < 0.1) * OBSTACLE).astype(np.uint8)
+    centred = np.zeros((96, 96), np.uint8)
+    centred[24:72, 24:72] = belief
+    glob = make_policy("lite2d_global", jax.random.key(0), CFG.L)
+    u = jnp.asarray(rng.normal(size=(2,)), jnp.float32)
+    for pose in ([20.5, 30.2, 1.0], [2.0, 45.0, -2.0]):
+        a = _state_at(belief, pose, small)
+        b = _state_at(centred, [pose[0] + 24, pose[1] + 24, pose[2]], big)
+        oa, ob = small.observe(a), big.observe(b)
+        np.testing.assert_array_equal(np.asarray(oa.maps), np.asarray(ob.maps))
+        ga = small.goal_from_action(a, goal_action(glob, u, oa, small.config))
+        gb = big.goal_from_action(b, goal_action(glob, u, ob, big.config))
+        np.testing.assert_allclose(np.asarray(ga) + 24, np.asarray(gb), atol=1e-3)
+
+
+def test_trained_world_keeps_the_checkpoints_global_scale():
+    from envs.world import trained_world
+    assert trained_world({"L": 240, "M": 480})["G"] == 480                  # saved before G
+    assert trained_world({"L": 240, "M": 480, "G": 0})["G"] == 480
+    assert trained_world({"L": 240, "M": 960, "G": 480})["G"] == 480
+    with pytest.raises(ValueError, match="G must be 0 or a multiple of L"):
+        WorldConfig(L=48, M=96, G=72)
