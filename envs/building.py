@@ -81,6 +81,7 @@ class Building:
     stair_floors: np.ndarray  # int32 [S, 2] (from, to): the lower and the upper floor
     stair_steps: np.ndarray   # int32 [S] risers
     stair_on: np.ndarray      # bool [S] False for padding
+    stair_z: np.ndarray       # float32 [S, 2] ground height (m) at the entrance and the exit end
 
     def floor(self, i) -> Floor:
         """Floor ``i`` as an ``envs.floor.Floor`` (for the 2D world; STAIR bits kept)."""
@@ -117,6 +118,34 @@ def stair_mask(b, s):
                      np.asarray(b.origin, np.float64), float(b.resolution), b.cells.shape[-1])
 
 
+def stair_walls(pieces, lower, origin, resolution, M):
+    """(stair, wall) bool [M, M] of one stair on one of its floors; ``pieces`` its dicts (x, y,
+    axis, length, width) in climbing order: one for a straight stair, flights and landings for a
+    turning one. ``stair`` is their footprint (gaps of a few cells between consecutive pieces
+    closed); a RING-cell railing walls it but at the end at this floor's height (the first
+    piece's entrance on the lower floor, the last one's exit on the upper), and a divider stands
+    between pieces that do not follow each other (a U stair's two flights), carved out of both:
+    an agent steps onto the stair only at that end, never from a flight's side nor from one
+    flight onto the other."""
+    rect = lambda c, axis, length, width: rect_mask(np.asarray(c, float), np.asarray(axis, float),
+                                                    length, width, origin, resolution, M)
+    masks = [rect((st["x"], st["y"]), st["axis"], st["length"], st["width"]) for st in pieces]
+    disk = lambda r: np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
+    stair = masks[0].copy()
+    for m0, m1 in zip(masks, masks[1:]):             # consecutive pieces meet (a scan leaves slivers)
+        stair |= ndimage.binary_closing(m0 | m1, disk(2))
+    near = [ndimage.binary_dilation(m, disk(RING)) for m in masks]
+    divider = np.zeros_like(stair)
+    for i in range(len(pieces)):
+        for j in range(i + 2, len(pieces)):
+            divider |= near[i] & near[j]
+    end = pieces[0] if lower else pieces[-1]
+    t, axis = RING * resolution, np.asarray(end["axis"], float)
+    tip = np.array([end["x"], end["y"]], float) + (-1.0 if lower else 1.0) * axis * (end["length"] + t) / 2
+    wall = ndimage.binary_dilation(stair, disk(RING)) & ~stair & ~rect(tip, axis, t + resolution, end["width"])
+    return stair & ~divider, wall | divider
+
+
 # ------------------------------------------------------------------------ agent motion (JAX)
 
 def stair_coords(b, x, y):
@@ -128,32 +157,38 @@ def stair_coords(b, x, y):
     return along, on
 
 
+def _ramp(b, floor, x, y):
+    """(on [S]: (x, y) lies on the piece and it joins ``floor``, ramp [S]: its ground height there,
+    linear from stair_z's entrance height to its exit height)."""
+    along, on = stair_coords(b, x, y)
+    on &= (b.stair_floors[:, 0] == floor) | (b.stair_floors[:, 1] == floor)
+    t = jnp.clip(along / b.stair_length, 0.0, 1.0)
+    return on, b.stair_z[:, 0] + t * (b.stair_z[:, 1] - b.stair_z[:, 0])
+
+
 def height_at(b, floor, x, y):
     """Height (m) of the ground under (x, y) for an agent on ``floor``: the floor's height, or on
-    a stair joining ``floor`` a linear ramp from the lower floor's height to the upper's."""
+    a stair (a piece of one) joining ``floor`` its ramp (``_ramp``)."""
     if b.stair_on.shape[0] == 0:
         return b.floor_z[floor]
-    along, on = stair_coords(b, x, y)
-    f0, f1 = b.stair_floors[:, 0], b.stair_floors[:, 1]
-    on &= (f0 == floor) | (f1 == floor)
-    t = jnp.clip(along / b.stair_length, 0.0, 1.0)
-    ramp = b.floor_z[f0] + t * (b.floor_z[f1] - b.floor_z[f0])
+    on, ramp = _ramp(b, floor, x, y)
     return jnp.where(jnp.any(on), ramp[jnp.argmax(on)], b.floor_z[floor])
 
 
 def step_pose(b, floor, x, y, yaw):
     """The agent moved to (x, y, yaw) on ``floor`` (the 2D planner's move, collision-checked on
     that floor's map): returns (pose (x, y, z, yaw) float32 [4], floor index). On a stair the
-    floor index is the stair's lower floor on its lower half and its upper floor on its upper
-    half; z follows the stair (``height_at``)."""
+    floor index is the stair's upper floor where the ground is at least halfway up from the lower
+    floor's height to the upper's (a straight stair's upper half; a turning stair's from its
+    middle landing), else its lower floor; z follows the stair (``height_at``)."""
     if b.stair_on.shape[0] == 0:
         return jnp.stack([x, y, b.floor_z[floor], yaw]).astype(jnp.float32), jnp.int32(floor)
-    along, on = stair_coords(b, x, y)
-    on &= (b.stair_floors[:, 0] == floor) | (b.stair_floors[:, 1] == floor)
+    on, ramp = _ramp(b, floor, x, y)
     i = jnp.argmax(on)
-    upper = along[i] >= b.stair_length[i] / 2
+    f0, f1 = b.stair_floors[i, 0], b.stair_floors[i, 1]
+    upper = ramp[i] >= (b.floor_z[f0] + b.floor_z[f1]) / 2
     floor = jnp.where(jnp.any(on), b.stair_floors[i, upper.astype(jnp.int32)], floor)
-    z = height_at(b, floor, x, y)
+    z = jnp.where(jnp.any(on), ramp[i], b.floor_z[floor])
     return jnp.stack([x, y, z, yaw]).astype(jnp.float32), floor.astype(jnp.int32)
 
 
@@ -442,13 +477,16 @@ def _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, t
     return cells, seeds, stairs
 
 
-def _stair_fields(stairs):
-    """Building's stair_* arrays from dicts x, y, axis, length, width, floors, steps."""
+def _stair_fields(stairs, floor_z):
+    """Building's stair_* arrays from dicts x, y, axis, length, width, floors, steps and, for a
+    piece of a turning stair, z (heights at its two ends; default its floors' heights)."""
     col = lambda k, dt, shape=(): np.array([s[k] for s in stairs], dt).reshape((len(stairs),) + shape)
+    z = [s.get("z", [floor_z[f] for f in s["floors"]]) for s in stairs]
     return dict(stair_centre=np.stack([col("x", np.float32), col("y", np.float32)], -1),
                 stair_axis=col("axis", np.float32, (2,)), stair_length=col("length", np.float32),
                 stair_width=col("width", np.float32), stair_floors=col("floors", np.int32, (2,)),
-                stair_steps=col("steps", np.int32), stair_on=np.ones(len(stairs), bool))
+                stair_steps=col("steps", np.int32), stair_on=np.ones(len(stairs), bool),
+                stair_z=np.array(z, np.float32).reshape(len(stairs), 2))
 
 
 def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
@@ -487,11 +525,11 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
         cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8)
         cells[f] |= np.where(exp, EXPLORABLE, 0).astype(np.uint8)
     start_floor = int(rng.integers(1, F)) if F > 1 and rng.random() < p_start_above else 0
+    floor_z = (np.arange(F) * floor_height).astype(np.float32)
     return Building(
-        cells=cells, floor_z=(np.arange(F) * floor_height).astype(np.float32),
-        starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32),
+        cells=cells, floor_z=floor_z, starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32),
         start_floor=np.int32(start_floor), n_floors=np.int32(F), resolution=np.float32(CELL_SIZE),
-        origin=np.zeros(2, np.float32), **_stair_fields(stairs))
+        origin=np.zeros(2, np.float32), **_stair_fields(stairs, floor_z))
 
 
 def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.0, 0.0),
@@ -526,7 +564,7 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
         cells=cells, floor_z=np.asarray(floor_z, np.float32), starts=np.array(starts, np.int32),
         start_floor=np.int32(start_floor), n_floors=np.int32(cells.shape[0]),
         resolution=np.float32(resolution), origin=np.asarray(origin, np.float32),
-        **_stair_fields(stairs))
+        **_stair_fields(stairs, floor_z))
 
 
 def pad_building(b, n_floors, n_stairs) -> Building:
@@ -547,7 +585,7 @@ def pad_building(b, n_floors, n_stairs) -> Building:
         stair_centre=pad(b.stair_centre, ps), stair_axis=pad(b.stair_axis, ps, 1.0),
         stair_length=pad(b.stair_length, ps, 1.0), stair_width=pad(b.stair_width, ps),
         stair_floors=pad(b.stair_floors, ps), stair_steps=pad(b.stair_steps, ps, 1),
-        stair_on=pad(b.stair_on, ps, False))
+        stair_on=pad(b.stair_on, ps, False), stair_z=pad(b.stair_z, ps))
 
 
 def stack_buildings(buildings) -> Building:
@@ -602,13 +640,13 @@ def building_boxes(b):
         for rect in merge_rects(slab):
             cell_box(rect, z[f] - SLAB, z[f], 1)
     for s in on:
-        (f0, f1), n = b.stair_floors[s], int(b.stair_steps[s])
+        f0, n = b.stair_floors[s, 0], int(b.stair_steps[s])
         ax, L, W = np.asarray(b.stair_axis[s], np.float64), float(b.stair_length[s]), float(b.stair_width[s])
-        rise, run = (z[f1] - z[f0]) / n, L / n
+        (z0, z1), run = np.asarray(b.stair_z[s], np.float64), L / n
         yaw = float(np.arctan2(ax[1], ax[0]))
         for k in range(n):
             a = -L / 2 + (k + 0.5) * run
-            top = z[f0] + (k + 1) * rise
+            top = z0 + (k + 1) * (z1 - z0) / n
             xy = np.asarray(b.stair_centre[s], np.float64) + a * ax
             boxes.append(((xy[0], xy[1], (z[f0] + top) / 2), (run / 2, W / 2, (top - z[f0]) / 2),
                           yaw, 2))

@@ -19,12 +19,15 @@
      OCCUPIED.
   4. Stairs: upward faces strictly between two consecutive floors form connected regions (parts
      within JOIN joined); a region whose heights span half the storey or more in at least 3
-     treads (peaks of its area over height) and whose treads rise along its long axis, each by
-     MIN_TREAD or more, is a stair (a bookshelf's stacked shelves, or a turning stair, are not:
-     left out, with a warning when they climb the whole storey). Its rectangle is the region's
-     minimum rotated rectangle, lengthened by one tread at its top (the top step is flush with the
-     upper floor), its axis points up the heights. Stair cells are free and STAIR on both floors;
-     a RING-cell railing walls each stair on both floors but at the end at that floor's height.
+     treads (peaks of its area over height) is a stair if its treads rise along its long axis,
+     each by MIN_TREAD or more (a straight stair: its rectangle is the region's minimum rotated
+     rectangle, lengthened by one tread at its top, where the top step is flush with the upper
+     floor), or if treads LANDING_DEPTH deep both ways (landings) split it into runs that each do
+     (an L or U stair: flights and landings, pieces of one stair, each with its own heights). A
+     bookshelf's stacked shelves, or a winding stair, are neither: left out, with a warning when
+     they climb the whole storey. Stair cells are free and STAIR on both floors; a RING-cell
+     railing walls each stair on both floors but at the end at that floor's height, and a divider
+     stands between a U stair's flights (``envs.building.stair_walls``).
   5. A cell is OUTSIDE unless a floor surface (or a stair) lies under it or it is OCCUPIED.
   Floors that no stair found joins to floor 0 are named in a warning (an episode cannot reach them).
 Every problem raises FloorError naming the file and what was expected.
@@ -36,7 +39,7 @@ import numpy as np
 import shapely
 import trimesh
 
-from envs.building import RING, STAIR, Building, make_building, rect_mask
+from envs.building import STAIR, Building, make_building, stair_walls
 from envs.floor import AGENT_RADIUS, CELL_SIZE, OCCUPIED, OUTSIDE, FloorError, _shift_any, disk_offsets
 
 AXES = "xyz"
@@ -48,6 +51,7 @@ FACING_UP = 0.5      # cos: a face this near up at a floor's height is floor (a 
 RISER_GAP = 0.05     # m: upward faces this close in height are one tread (risers are >= 0.1 m)
 MIN_TREAD = 0.15     # m: the least run of a stair's step (building codes ask >= 0.22 m)
 JOIN = 0.025         # m: upward faces this close in plan are one surface (half a cell)
+LANDING_DEPTH = 0.6  # m: a stair's tread this deep both ways is a landing (treads are <= 0.45 m)
 TO_Z_UP = {"x": [[0, 1, 0], [0, 0, 1], [1, 0, 0]], "y": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
            "z": np.eye(3)}
 TO_Z_UP.update({"-" + a: np.diag([1.0, -1.0, -1.0]) @ np.asarray(r, float) for a, r in TO_Z_UP.items()})
@@ -204,11 +208,73 @@ def tread_levels(h, w):
     return (peaks[keep] + b.min()) * 0.01
 
 
+def _rectangle(geom):
+    """(centre [2], unit long axis [2], length, width) of a shape's minimum rotated rectangle."""
+    corners = np.asarray(shapely.oriented_envelope(geom).exterior.coords)[:4]
+    e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
+    if np.linalg.norm(e1) < np.linalg.norm(e2):
+        e1, e2 = e2, e1
+    length = np.linalg.norm(e1)
+    return corners.mean(0), e1 / max(length, 1e-12), length, np.linalg.norm(e2)
+
+
+def _flight(shape, xy, hz, treads, z, top):
+    """A straight run of ``treads`` (heights; the union of their faces ``shape``, the faces'
+    centres ``xy`` at heights ``hz``) as a stair piece whose ground rises from z[0] to z[1]:
+    (piece or None, the treads' positions along its axis). None when the treads do not each lie a
+    tread further along one axis. ``top``: the run ends at the upper floor, its top step flush
+    with it (the rectangle is one tread longer there)."""
+    centre, axis, length, width = _rectangle(shape)
+    along = (xy - centre) @ axis
+    if np.sum(along * (hz - hz.mean())) < 0:
+        axis, along = -axis, -along
+    at = np.array([along[np.abs(hz - t) <= RISER_GAP / 2].mean() for t in treads])
+    tread = length / treads.size
+    if np.any(np.diff(at) < MIN_TREAD) or tread < MIN_TREAD:
+        return None, at
+    grow = tread if top else 0.0
+    return dict(x=centre[0] + axis[0] * grow / 2, y=centre[1] + axis[1] * grow / 2, axis=axis,
+                length=length + grow, width=width, z=tuple(z), steps=treads.size + int(top)), at
+
+
+def _pieces(part, xy, hz, tris_xy, treads, z0, z1):
+    """The pieces of a stair region climbing z0 -> z1 in ``treads``: one straight flight, or
+    flights joined by landings (treads whose rectangle is LANDING_DEPTH deep or more both ways: an
+    L or U stair), each flight rising along its own axis: (pieces or None, tread positions)."""
+    one, at = _flight(part, xy, hz, treads, (z0, z1), True)
+    if one is not None:
+        return [one], at
+    level = [np.abs(hz - t) <= RISER_GAP / 2 for t in treads]
+    shapes = [shapely.union_all(shapely.make_valid(shapely.polygons(tris_xy[m]))) for m in level]
+    deep = np.array([_rectangle(g)[3] >= LANDING_DEPTH for g in shapes])
+    if not deep.any() or deep[0] or deep[-1] or np.any(deep[1:] & deep[:-1]):
+        return None, at
+    pieces, run, base = [], [], z0
+    for i in range(treads.size + 1):
+        if i < treads.size and not deep[i]:
+            run.append(i)
+            continue
+        sel = np.any([level[k] for k in run], 0)
+        last = i == treads.size
+        fl, at = _flight(shapely.union_all([shapes[k] for k in run]), xy[sel], hz[sel], treads[run],
+                         (base, z1 if last else treads[run[-1]]), last)
+        if fl is None:
+            return None, at
+        pieces.append(fl)
+        if not last:
+            c, axis, length, width = _rectangle(shapes[i])
+            pieces.append(dict(x=c[0], y=c[1], axis=axis, length=length, width=width,
+                               z=(treads[i], treads[i]), steps=1))
+            run, base = [], treads[i]
+    return pieces, at
+
+
 def find_stairs(mesh, floor_z, path="mesh", margin=(0.05, 0.15)):
-    """Stairs (dicts for make_building) between consecutive floors. A region of upward faces
-    that spans half the storey in 3 or more treads but does not rise along one axis (treads
-    stacked, e.g. a bookshelf, or a turning stair) is not a straight stair: it is left out, with
-    a warning when it spans the whole storey."""
+    """Stairs between consecutive floors, each a list of pieces (dicts for make_building) in
+    climbing order: a straight flight, or flights and the landings between them (an L or U
+    stair). A region of upward faces that spans half the storey in 3 or more treads but whose
+    treads do not rise along one axis per flight (treads stacked, e.g. a bookshelf, or a winding
+    stair) is left out, with a warning when it spans the whole storey."""
     up = mesh.face_normals[:, 2] > WALKABLE
     tris, c, w = mesh.triangles[up], mesh.triangles_center[up], mesh.area_faces[up]
     stairs = []
@@ -227,45 +293,19 @@ def find_stairs(mesh, floor_z, path="mesh", margin=(0.05, 0.15)):
             treads = tread_levels(hz, w[sel][inside])
             if treads.size < 3 or hz.max() - hz.min() < 0.5 * (z1 - z0):
                 continue
-            corners = np.asarray(shapely.oriented_envelope(part).exterior.coords)[:4]
-            e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
-            axis, width = (e1, np.linalg.norm(e2)) if np.linalg.norm(e1) >= np.linalg.norm(e2) \
-                else (e2, np.linalg.norm(e1))
-            length = np.linalg.norm(axis)
-            axis = axis / length
-            centre = corners.mean(0)
-            along = (xy - centre) @ axis
-            if np.sum(along * (hz - hz.mean())) < 0:
-                axis, along = -axis, -along
-            # a straight stair: each tread further along the axis than the one below, by a tread
-            at = np.array([along[np.abs(hz - t) <= RISER_GAP / 2].mean() for t in treads])
-            tread = length / treads.size
-            if np.any(np.diff(at) < MIN_TREAD) or tread < MIN_TREAD:
+            pieces, at = _pieces(part, xy, hz, tris[sel][inside][:, :, :2], treads, z0, z1)
+            if pieces is None:
                 if hz.max() - hz.min() >= 0.9 * (z1 - z0) - margin[1]:
+                    centre = np.asarray(part.centroid.coords[0])
                     warnings.warn(f"{path}: upward faces at {np.round(centre, 2).tolist()} m climb from "
                                   f"floor {i} to floor {i + 1} in {treads.size} treads (at "
-                                  f"{np.round(treads, 2).tolist()} m) but not along one axis (treads' "
-                                  f"positions along it {np.round(at, 2).tolist()} m); only straight "
-                                  f"stairs are modelled: left out", stacklevel=3)
+                                  f"{np.round(treads, 2).tolist()} m) but not along one axis per flight "
+                                  f"(treads' positions along it {np.round(at, 2).tolist()} m); straight, L "
+                                  f"and U stairs (flights joined by landings) are modelled: left out",
+                                  stacklevel=3)
                 continue
-            stairs.append(dict(x=centre[0] + axis[0] * tread / 2, y=centre[1] + axis[1] * tread / 2,
-                               axis=axis, length=length + tread, width=width, floors=(i, i + 1),
-                               steps=treads.size + 1))
+            stairs.append([dict(p, floors=(i, i + 1)) for p in pieces])
     return stairs
-
-
-def railing(st, lower, origin, resolution, M):
-    """bool [M, M]: a wall RING cells thick around a stair on one of its floors, open only at the
-    end at that floor's height (the entrance on the lower floor, the exit on the upper): a scan's
-    railing is inside the stair's rectangle (cleared with it) or missing, and an agent must not
-    step onto a flight from its side, nor from the upper floor onto its foot."""
-    t, axis = RING * resolution, np.asarray(st["axis"], float)
-    centre, length, width = np.array([st["x"], st["y"]], float), st["length"], st["width"]
-    out = -1.0 if lower else 1.0
-    ring = rect_mask(centre, axis, length + 2 * t, width + 2 * t, origin, resolution, M) & \
-        ~rect_mask(centre, axis, length, width, origin, resolution, M)
-    end = centre + out * axis * (length + t) / 2
-    return ring & ~rect_mask(end, axis, t + resolution, width, origin, resolution, M)
 
 
 def z_up_mesh(path, up):
@@ -318,22 +358,22 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
         for dz in slice_heights:
             occ |= section_occupancy(mesh, floor_z[f] + dz, origin, resolution, M)
         stair = np.zeros((M, M), bool)
-        for st in stairs:
-            if f in st["floors"]:
-                stair |= rect_mask((st["x"], st["y"]), st["axis"], st["length"], st["width"],
-                                   origin, resolution, M)
-                occ |= railing(st, f == st["floors"][0], origin, resolution, M)
+        for pieces in stairs:
+            if f in pieces[0]["floors"]:
+                cells_, wall = stair_walls(pieces, f == pieces[0]["floors"][0], origin, resolution, M)
+                stair |= cells_
+                occ |= wall
         occ &= ~stair
         cells[f] = np.where(occ, OCCUPIED, np.where(floor_mask[f] | stair, 0, OUTSIDE))
         cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)
     joined = {0}
     for _ in range(F):
-        joined |= {f for st in stairs if joined & set(st["floors"]) for f in st["floors"]}
+        joined |= {f for st in stairs if joined & set(st[0]["floors"]) for f in st[0]["floors"]}
     if len(joined) < F:
         warnings.warn(f"{path}: no stair found joins floor(s) {sorted(set(range(F)) - joined)} (at "
                       f"{[round(floor_z[f], 2) for f in sorted(set(range(F)) - joined)]} m) to floor 0: "
                       f"an episode from floor 0 cannot reach them (their CR counts 0)", stacklevel=2)
-    return make_building(cells, floor_z, stairs, resolution=resolution, origin=origin,
+    return make_building(cells, floor_z, [p for st in stairs for p in st], resolution=resolution, origin=origin,
                          agent_radius=agent_radius)
 
 

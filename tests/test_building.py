@@ -371,6 +371,87 @@ def test_mesh_stair_is_entered_only_at_its_floors_end(tmp_path):
     assert b.cells[0][cell(1.5, 4.5)] & NAVIGABLE and b.cells[1][cell(6.5, 4.5)] & NAVIGABLE
 
 
+def turning_stair_mesh(kind):
+    """Two 10 m floors 3 m apart joined by a turning stair in open space (18 risers of 1/6 m, treads
+    0.28 m, flights 1 m wide, no railing) under a hole in the upper slab: an "L" (8 treads along
+    +x from x = 2 at y 3-4, a 1 m square landing at 1.5 m, 8 treads along +y) or a "U" (the second
+    flight back along -x at y 4-5, touching the first with no wall between; landing 1.2 m deep)."""
+    box = lambda lo, hi: trimesh.creation.box(np.subtract(hi, lo), trimesh.transformations.translation_matrix(
+        np.add(lo, hi) / 2))
+    r, d = 3.0 / 18, 0.28
+    a = [box((2 + k * d, 3, 0), (2 + (k + 1) * d, 4, (k + 1) * r)) for k in range(8)]
+    x1 = 2 + 8 * d
+    if kind == "L":
+        hole = (2, x1 + 1, 3, 4 + 8 * d)
+        parts = a + [box((x1, 3, 0), (x1 + 1, 4, 9 * r))]
+        parts += [box((x1, 4 + k * d, 0), (x1 + 1, 4 + (k + 1) * d, (k + 10) * r)) for k in range(8)]
+    else:
+        hole = (2, x1 + 1.2, 3, 5)
+        parts = a + [box((x1, 3, 0), (x1 + 1.2, 5, 9 * r))]
+        parts += [box((x1 - (k + 1) * d, 4, 0), (x1 - k * d, 5, (k + 10) * r)) for k in range(8)]
+    x0, x1_, y0, y1 = hole
+    parts += [box((0, 0, -0.2), (10, 10, 0)), box((0, 0, 2.8), (10, y0, 3)), box((0, y1, 2.8), (10, 10, 3)),
+              box((0, y0, 2.8), (x0, y1, 3)), box((x1_, y0, 2.8), (10, y1, 3))]
+    for z in (0, 3):
+        parts += [box((0, 0, z), (10, 0.1, z + 2.8)), box((0, 9.9, z), (10, 10, z + 2.8)),
+                  box((0, 0, z), (0.1, 10, z + 2.8)), box((9.9, 0, z), (10, 10, z + 2.8))]
+    return trimesh.util.concatenate(parts)
+
+
+def walk(b, points, floor=0, n=400):
+    """(z, floor) at ``n`` points along the polyline ``points`` (x, y), stepping the pose."""
+    pts = np.asarray(points, float)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.linspace(0, seg.sum(), n)
+    xy = np.stack([np.interp(s, np.concatenate([[0], np.cumsum(seg)]), pts[:, k]) for k in (0, 1)], 1)
+    step, floor, out = jax.jit(step_pose), jnp.int32(floor), []
+    for x, y in xy:
+        pose, floor = step(b, floor, jnp.float32(x), jnp.float32(y), jnp.float32(0.0))
+        out.append((float(pose[2]), int(floor)))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", ["L", "U"])
+def test_mesh_import_of_a_turning_stair(kind, tmp_path):
+    """An L or U stair is imported as its flights and the landing between them (one stair, three
+    pieces with their own heights): walking up it z rises from floor 0's height to floor 1's, the
+    floor switches on the landing, and each floor's map opens it only at the end at its height;
+    a U stair's flights have a wall between them (none in the mesh: they touch). Its mesh
+    round-trips."""
+    turning_stair_mesh(kind).export(tmp_path / "turn.ply")
+    b = load_building_mesh(tmp_path / "turn.ply", up="z")
+    assert len(b.stair_on) == 3 and np.all(b.stair_floors == [0, 1])
+    np.testing.assert_allclose(b.stair_z, [[0, 8 / 6], [1.5, 1.5], [1.5, 3.0]], atol=0.02)
+    np.testing.assert_array_equal(b.stair_steps, [8, 1, 9])
+    np.testing.assert_allclose(b.stair_axis[[0, 2]], [[1, 0], [0, 1]] if kind == "L" else [[1, 0], [-1, 0]], atol=0.01)
+    x1 = 2 + 8 * 0.28
+    path = [(1.5, 3.5), (x1 + 0.5, 3.5), (x1 + 0.5, 7.0)] if kind == "L" else \
+        [(1.5, 3.45), (x1 + 0.6, 3.45), (x1 + 0.6, 4.55), (1.5, 4.55)]
+    zf = walk(b, path)
+    assert zf[0, 0] == pytest.approx(0.0) and zf[-1, 0] == pytest.approx(3.0, abs=1e-4)
+    assert np.all(np.diff(zf[:, 0]) >= -1e-4) and np.all(np.diff(zf[:, 1]) >= 0)
+    assert list(np.unique(zf[:, 1])) == [0, 1]
+    switch = np.argmax(zf[:, 1] == 1)
+    assert zf[switch, 0] == pytest.approx(1.5, abs=0.02)                  # on the landing
+    cell = lambda x, y: tuple(world_to_cell(b, np.array([x, y])))
+    blocked = lambda f, x, y: bool(b.cells[f][cell(x, y)] & BLOCKED)
+    top = (x1 + 0.5, 6.6) if kind == "L" else (1.64, 4.55)   # past the top step (flush with floor 1)
+    for f in (0, 1):
+        assert blocked(f, 3.0, 2.92)                                        # the first flight's side
+        assert b.cells[f][cell(x1 + 0.5, 3.5)] & NAVIGABLE                  # the landing is reached
+    assert not blocked(0, 1.9, 3.5) and blocked(0, *top)                    # lower floor: foot open, top closed
+    assert blocked(1, 1.92, 3.5) and not blocked(1, *top)                   # upper floor: foot closed, top open
+    if kind == "U":
+        for f in (0, 1):
+            assert blocked(f, 3.0, 3.93) and blocked(f, 3.0, 4.07)          # the divider
+            assert b.cells[f][cell(3.0, 3.45)] & NAVIGABLE and b.cells[f][cell(3.0, 4.55)] & NAVIGABLE
+    got = load_building_mesh(export_building(b, tmp_path / "again.ply"), up="z", origin=b.origin,
+                             M=b.cells.shape[-1])
+    np.testing.assert_allclose(got.stair_z, b.stair_z, atol=0.02)
+    np.testing.assert_allclose(got.stair_centre, b.stair_centre, atol=0.06)
+    np.testing.assert_array_equal(got.stair_steps, b.stair_steps)
+
+
 def test_make_building_starts_central_and_clear_of_the_stairs():
     cells = np.full((1, 64, 64), OUTSIDE, np.uint8)
     cells[0, 8:56, 8:56] = 0                                   # a 2.4 m room, no stairs
