@@ -1,11 +1,15 @@
-"""Multi-floor buildings: procedural floors stacked and joined by straight stairs, as arrays.
+"""Multi-floor buildings: procedural floors stacked and joined by stairs, as arrays.
 
 A ``Building`` is F floor maps on one grid (the cells of ``envs.floor``, 0.05 m, rows growing
 with world y; cell (r, c) covers ``origin + ([c, r] + [0, 1)) * resolution``; origin yaw is 0),
-the floors' heights, and S stairs. Each stair is a rectangle (centre, unit axis from entrance to
-exit, length along the axis, width) from a lower floor to the floor above it: the entrance is
-its bottom short side on the lower floor, the exit its top short side on the upper floor, and it
-rises in ``steps`` equal risers (the last step is flush with the upper floor).
+the floors' heights, and S stair pieces. Each piece is a rectangle (centre, unit axis from
+entrance to exit, length along the axis, width) joining a lower floor to the floor above it,
+whose ground rises from ``stair_z[0]`` at its entrance (bottom short side) to ``stair_z[1]`` at
+its exit in ``steps`` equal risers. A straight stair is one piece from floor to floor (the last
+step flush with the upper floor); a turning (L or U) stair, as mesh import finds them, is its
+flights and the landings between them, consecutive pieces in climbing order (a landing: one
+flat step). ``stair_height`` holds each piece's ground height per cell (the 2D sensor's stair
+heights). Procedural buildings have straight stairs; ``stair_walls`` walls any of them.
 
 How a stair shows in the 2D floor maps (both floors it joins):
   * its rectangle is free, NAVIGABLE and flagged STAIR on both floors;
@@ -19,8 +23,9 @@ How a stair shows in the 2D floor maps (both floors it joins):
     (0.8 m) deep is either cleared or, line by line where the building's outline (or another
     stair's wall) comes within it, walled up to there: a passage beside a stair is at least
     0.8 m wide, or there is none. No free cell touches OUTSIDE (a wall stays between).
-The agent's floor index switches at a stair's midpoint (``step_pose``), where the map it plans
-on changes from the lower floor's (exit end closed) to the upper floor's (exit end open).
+The agent's floor index switches where the ground is halfway up (``step_pose``): a straight
+stair's midpoint, a turning stair's middle landing; there the map it plans on changes from the
+lower floor's (exit end closed) to the upper floor's (exit end open).
 
 Generation is numpy (not in the training loop): floors come from ``envs.procedural``, each
 shifted so the building outlines share a centre; a stair's footprint (stair, ring, landings and
@@ -35,6 +40,7 @@ redrawn (``tries`` per direction), then the upper floor, then the whole set of f
 (``attempts``), then FloorError. NAVIGABLE and EXPLORABLE are then recomputed with
 ``envs.floor``.
 """
+import dataclasses
 import functools
 import math
 
@@ -82,6 +88,8 @@ class Building:
     stair_steps: np.ndarray   # int32 [S] risers
     stair_on: np.ndarray      # bool [S] False for padding
     stair_z: np.ndarray       # float32 [S, 2] ground height (m) at the entrance and the exit end
+    stair_height: np.ndarray  # float16 [F, M, M] ground height (m) of the cells on a stair joining
+                              # each floor (its piece's ramp at the cell centre), NaN elsewhere
 
     def floor(self, i) -> Floor:
         """Floor ``i`` as an ``envs.floor.Floor`` (for the 2D world; STAIR bits kept)."""
@@ -139,10 +147,13 @@ def stair_walls(pieces, lower, origin, resolution, M):
     for i in range(len(pieces)):
         for j in range(i + 2, len(pieces)):
             divider |= near[i] & near[j]
-    end = pieces[0] if lower else pieces[-1]
-    t, axis = RING * resolution, np.asarray(end["axis"], float)
+    e = 0 if lower else len(pieces) - 1
+    end, t = pieces[e], RING * resolution
+    axis = np.asarray(end["axis"], float)
     tip = np.array([end["x"], end["y"]], float) + (-1.0 if lower else 1.0) * axis * (end["length"] + t) / 2
-    wall = ndimage.binary_dilation(stair, disk(RING)) & ~stair & ~rect(tip, axis, t + resolution, end["width"])
+    opening = rect(tip, axis, t + resolution, end["width"])          # not beside a flight it does not join
+    opening &= ~np.any([near[j] for j in range(len(pieces)) if abs(j - e) >= 2] or [np.zeros_like(stair)], 0)
+    wall = ndimage.binary_dilation(stair, disk(RING)) & ~stair & ~opening
     return stair & ~divider, wall | divider
 
 
@@ -526,10 +537,10 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
         cells[f] |= np.where(exp, EXPLORABLE, 0).astype(np.uint8)
     start_floor = int(rng.integers(1, F)) if F > 1 and rng.random() < p_start_above else 0
     floor_z = (np.arange(F) * floor_height).astype(np.float32)
-    return Building(
+    return _with_stair_height(Building(
         cells=cells, floor_z=floor_z, starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32),
         start_floor=np.int32(start_floor), n_floors=np.int32(F), resolution=np.float32(CELL_SIZE),
-        origin=np.zeros(2, np.float32), **_stair_fields(stairs, floor_z))
+        origin=np.zeros(2, np.float32), **_stair_fields(stairs, floor_z), stair_height=None))
 
 
 def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.0, 0.0),
@@ -560,11 +571,30 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
         starts.append((rr[i], cc[i]))
         nav, exp = navigable_and_explorable(free, starts[-1], radius_cells)
         cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8) | np.where(exp, EXPLORABLE, 0).astype(np.uint8)
-    return Building(
+    return _with_stair_height(Building(
         cells=cells, floor_z=np.asarray(floor_z, np.float32), starts=np.array(starts, np.int32),
         start_floor=np.int32(start_floor), n_floors=np.int32(cells.shape[0]),
         resolution=np.float32(resolution), origin=np.asarray(origin, np.float32),
-        **_stair_fields(stairs, floor_z))
+        **_stair_fields(stairs, floor_z), stair_height=None))
+
+
+def _with_stair_height(b) -> Building:
+    """``b`` with its stair_height map: each piece's ramp (``height_at``) at its cells' centres on
+    both floors it joins (the first piece where they overlap)."""
+    F, M = b.cells.shape[:2]
+    h = np.full((F, M, M), np.nan, np.float32)
+    res, o = float(b.resolution), np.asarray(b.origin, np.float64)
+    x = o[0] + (np.arange(M) + 0.5) * res
+    y = o[1] + (np.arange(M) + 0.5) * res
+    for s in reversed(range(len(b.stair_on))):
+        along = (x[None, :] - b.stair_centre[s, 0]) * b.stair_axis[s, 0] + \
+            (y[:, None] - b.stair_centre[s, 1]) * b.stair_axis[s, 1] + b.stair_length[s] / 2
+        t = np.clip(along / b.stair_length[s], 0.0, 1.0)
+        ramp = b.stair_z[s, 0] + t * (b.stair_z[s, 1] - b.stair_z[s, 0])
+        on = stair_mask(b, s)
+        for f in b.stair_floors[s]:
+            h[f] = np.where(on, ramp, h[f])
+    return dataclasses.replace(b, stair_height=h.astype(np.float16))
 
 
 def pad_building(b, n_floors, n_stairs) -> Building:
@@ -585,7 +615,8 @@ def pad_building(b, n_floors, n_stairs) -> Building:
         stair_centre=pad(b.stair_centre, ps), stair_axis=pad(b.stair_axis, ps, 1.0),
         stair_length=pad(b.stair_length, ps, 1.0), stair_width=pad(b.stair_width, ps),
         stair_floors=pad(b.stair_floors, ps), stair_steps=pad(b.stair_steps, ps, 1),
-        stair_on=pad(b.stair_on, ps, False), stair_z=pad(b.stair_z, ps))
+        stair_on=pad(b.stair_on, ps, False), stair_z=pad(b.stair_z, ps),
+        stair_height=pad(b.stair_height, pf, np.nan))
 
 
 def stack_buildings(buildings) -> Building:

@@ -43,7 +43,7 @@ from envs.pytree import pytree_dataclass, replace
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvState, World, WorldConfig
 from lite_jax.topology import (EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, FloorStairTopology,
-                               Rect, Topology, TopologyConfig, edge_rects,
+                               Topology, TopologyConfig, cell_centres, edge_rects,
                                inside_rectangle, local_action)
 
 SENSING = ("2d", "depth")
@@ -104,32 +104,35 @@ class MultiFloorWorld:
         """The map the planner plans on: the current floor's stair cells are obstacles (the 2D
         explorer explores the floor; stairs are the topology's) except, in GoingToStair and OnStair,
         those of the stair it heads for (its rectangle grown by match_margin), and in OnStair the
-        stair's centre line out to its goal is free as well."""
+        stair cells seen from on it and the way out to its goal (``FloorStairTopology.climb``:
+        the map is the floor left, whose walls at the far end the other floor does not have) are
+        free as well."""
         c = self.fst.config
         M = belief.shape[-1]
         on = topo.state == ON_STAIR
         k = jnp.where(on, topo.stair, jnp.where(topo.state == GOING_TO_STAIR, topo.target, -1))
         stair = jax.tree.map(lambda a: a[jnp.maximum(k, 0)], edge_rects(topo))
-        line = Rect(stair.centre, stair.axis, stair.half_len + c.beyond_stair, stair.half_wid, stair.cells)
-        rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
+        rc = cell_centres(M)
         stairs = topo.stair_map[jnp.maximum(topo.floor, 0)]
         mine = (k >= 0) & inside_rectangle(rc, stair, c.match_margin)
-        free = (stairs & mine) | (on & (k >= 0) & inside_rectangle(rc, line, 0.0))
+        _, way = self.fst.climb(topo)
+        free = (stairs & mine) | (on & (k >= 0) & (inside_rectangle(rc, way, 0.0) | topo.climb_seen))
         belief = jnp.where(stairs, belief | jnp.uint8(OBSTACLE), belief)
         return jnp.where(free, belief & ~jnp.uint8(OBSTACLE), belief)
 
     def sense(self, building, scene, floor, rc_pose, pose, key):
         """(this frame's map uint8 [M, M], stair cells seen bool [M, M], their world z float32
-        [M, M] (depth sensing; None with "2d": the 2D sensor has no heights), the camera's (depth,
-        labels) [H, W] (depth sensing; [1, 1] zeros with "2d")) on ``floor`` at ``rc_pose``
-        (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
+        [M, M] (NaN: not a stair cell seen; "2d": the building's stair heights, as a depth camera
+        measures them), the camera's (depth, labels) [H, W] (depth sensing; [1, 1] zeros with
+        "2d")) on ``floor`` at ``rc_pose`` (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
         c = self.config
         empty = jnp.zeros((c.M, c.M), jnp.uint8)
         if self.sensing == "2d":
             cells = building.cells[floor]
             m = self.world.sense(empty, cells, rc_pose, key)
             raw = (jnp.zeros((1, 1), jnp.float32), jnp.zeros((1, 1), jnp.int32))
-            return m, ((m & EXPLORED) > 0) & ((cells & STAIR) > 0), None, raw
+            stair = ((m & EXPLORED) > 0) & ((cells & STAIR) > 0)
+            return m, stair, jnp.where(stair, building.stair_height[floor].astype(jnp.float32), jnp.nan), raw
         from envs import depth
         d, label = depth.depth_camera(self.model, scene, pose, height=self.depth_hw[0],
                                       width=self.depth_hw[1], hfov_deg=c.hfov_deg,

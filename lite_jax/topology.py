@@ -25,6 +25,10 @@ seen only in part from its floor), and at its foot (z still at the floor) a full
 (the agent stays OnStair within match_margin past the refitted entrance end);
 stair cells close together are one stair and, where the stair's heights are known (a depth
 camera's points, ``stair_z``) and rise, its run is along their gradient (``fit_rectangle``);
+in OnStair the goal follows those heights (``climb_goal``: past the far end where it reaches
+another floor's height, else onto the farthest cells seen, turning on a landing to see the next
+flight), so turning stairs are climbed, and the agent stays OnStair on any stair cell seen from
+on it;
 a non-finite pose leaves the topology as it was (``pose_ok``
 False).
 """
@@ -39,6 +43,7 @@ from envs import frontier
 from envs.pytree import pytree_dataclass, replace
 from envs.sensor import EXPLORED
 
+CLIMB_WINDOW = 200   # cells (10 m) round a climbed stair's centre where its goal is looked for
 # S_t, the FSM's states (Algorithm 2)
 EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, ALL_EXPLORED = 0, 1, 2, 3
 STATES = ("ExploringFloor", "GoingToStair", "OnStair", "AllExplored")
@@ -70,6 +75,10 @@ class TopologyConfig:
     min_flight_slope: float = 0.2   # m/m: stair heights rising at least this steeply give the run's axis
     stair_join_m: float = 0.3       # stair cells this close are one stair (a flight going down, seen
                                     # from its top, shows each tread's front only: a strip per tread)
+    climb_band_m: float = 0.6       # OnStair: the stair cells seen this far below the highest (above
+                                    # the lowest, going down) give the climb's direction there
+    landing_look: float = 10.0      # OnStair: within this of the highest cells seen, short of a floor
+                                    # (a landing), the agent turns to look for the next flight
 
     @property
     def min_rise(self):
@@ -105,6 +114,8 @@ class Topology:
     stair_z: jnp.ndarray          # float32 [F, M, M] world z of the stair seen in each cell (NaN: none / unknown)
     climb_map: jnp.ndarray        # bool [M, M] cells of the stair being climbed seen from on it (OnStair)
     climb_z: jnp.ndarray          # float32 [M, M] their z
+    climb_seen: jnp.ndarray       # bool [M, M] every stair cell seen from on the stair being climbed
+    climb_seen_z: jnp.ndarray     # float32 [M, M] their z
     stair_cells: jnp.ndarray      # int32 [F] stair map cells when its edges were last refreshed
     explored_cells: jnp.ndarray   # int32 [F]
     last_gain_frame: jnp.ndarray  # int32 [F] frame of the last new explored cell
@@ -186,19 +197,7 @@ def fit_rectangle(mask, z=None, min_rise=math.inf):
     rect = rectangle_from_moments(n, jnp.stack([cr, cc], -1), a, b, d)
     if z is None:
         return rect
-    known = mask & jnp.isfinite(z)
-    k = known.astype(jnp.float32)
-    nk = jnp.maximum(jnp.sum(k, (-2, -1)), 1.0)
-    zk = jnp.where(known, z, 0.0)
-    kmom = lambda x: jnp.sum(k * x, (-2, -1)) / nk
-    kr, kc, kz = kmom(r[:, None]), kmom(c[None, :]), kmom(zk)
-    er, ec = r[:, None] - kr[..., None, None], c[None, :] - kc[..., None, None]
-    ez = zk - kz[..., None, None]
-    ka, kb, kd = kmom(er * er), kmom(er * ec), kmom(ec * ec)
-    sr, sc = kmom(er * ez), kmom(ec * ez)
-    det = ka * kd - kb * kb
-    safe = jnp.where(det > 1e-3, det, 1.0)
-    g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[..., None]   # dz / d(row, col)
+    g, det, _ = height_gradient(mask & jnp.isfinite(z), z)
     rise = jnp.sqrt(jnp.sum(g * g, -1))
     use = (det > 1e-3) & (rise >= min_rise)
     u = g / jnp.maximum(rise, 1e-9)[..., None]
@@ -207,6 +206,76 @@ def fit_rectangle(mask, z=None, min_rise=math.inf):
                  half_extent(var(-u[..., 1], u[..., 0])), rect.cells)
     pick = lambda x, y: jnp.where(use[..., None] if x.ndim > use.ndim else use, x, y)
     return jax.tree.map(pick, along, rect)
+
+
+def height_gradient(known, z):
+    """(dz / d(row, col) [..., 2] of the least-squares plane through the heights ``z`` [h, w] of
+    the cells ``known`` bool [..., h, w] (cell centres at +0.5; 0 where they lie on a line), the
+    determinant of their 2x2 covariance, their centroid [..., 2])."""
+    h, w = known.shape[-2:]
+    r = jnp.arange(h, dtype=jnp.float32)[:, None] + 0.5
+    c = jnp.arange(w, dtype=jnp.float32)[None, :] + 0.5
+    k = known.astype(jnp.float32)
+    nk = jnp.maximum(jnp.sum(k, (-2, -1)), 1.0)
+    zk = jnp.where(known, z, 0.0)
+    kmom = lambda x: jnp.sum(k * x, (-2, -1)) / nk
+    kr, kc, kz = kmom(r), kmom(c), kmom(zk)
+    er, ec = r - kr[..., None, None], c - kc[..., None, None]
+    ez = zk - kz[..., None, None]
+    ka, kb, kd = kmom(er * er), kmom(er * ec), kmom(ec * ec)
+    sr, sc = kmom(er * ez), kmom(ec * ez)
+    det = ka * kd - kb * kb
+    safe = jnp.where(det > 1e-3, det, 1.0)
+    g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[..., None]
+    return jnp.where((det > 1e-3)[..., None], g, 0.0), det, jnp.stack([kr, kc], -1)
+
+
+def cell_centres(h, w=None, top_left=(0, 0)):
+    """float32 [h, w, 2]: the (row, col) centres of the cells of an h x w window at ``top_left``."""
+    w = h if w is None else w
+    rc = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1).astype(jnp.float32)
+    return rc + 0.5 + jnp.asarray(top_left, jnp.float32)
+
+
+def window_at(centre, size, M):
+    """Top-left cell (int32 [2]) of the size x size window round ``centre`` kept inside the M x M map."""
+    return jnp.clip(jnp.floor(centre).astype(jnp.int32) - size // 2, 0, M - size)
+
+
+def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0)):
+    """OnStair's goal from the heights ``z`` of the climbed stair's cells seen (``seen``; a window
+    at ``top_left`` of the map), from the farthest of them along the climb: the highest going up,
+    the lowest going down (they lie below ``z_from``, the floor left). Where those reach another
+    floor's height (``floor_gap_m`` from z_from): ``beyond_stair`` past them along the climb's
+    direction there (the gradient of the heights within ``climb_band_m`` of them), a flight's far
+    end. Short of it (a landing, or a flight seen only in part): those cells themselves, and once
+    the agent is within ``landing_look`` of them a point ``beyond_stair`` to its left, so it turns
+    and sees the next flight of a turning stair. Returns (goal (row, col), ok, the way out: a
+    Rect from the far cells to the goal, as wide as they are): not ok where fewer than
+    ``min_stair_cells`` heights are known, or past a far end they do not rise (the rectangle's
+    goal then)."""
+    c = config
+    known = seen & jnp.isfinite(z)
+    n = jnp.sum(known)
+    zk = jnp.where(known, z, 0.0)
+    up = jnp.sum(zk) >= z_from * n
+    h = jnp.where(up, zk, -zk)                                          # grows along the climb
+    e = jnp.max(jnp.where(known, h, -jnp.inf))
+    g, det, _ = height_gradient(known & (h >= e - c.climb_band_m), h)
+    top = known & (h >= e - 0.1)
+    _, _, far = height_gradient(top, h)
+    rise = jnp.sqrt(jnp.sum(g * g))
+    u = g / jnp.maximum(rise, 1e-9)
+    across = jnp.sum((cell_centres(*known.shape) - far) * jnp.stack([-u[1], u[0]]), -1)
+    wide = half_extent(jnp.sum(jnp.where(top, across ** 2, 0.0)) / jnp.maximum(jnp.sum(top), 1))
+    far = far + jnp.asarray(top_left, jnp.float32)
+    floor_reached = jnp.where(up, e - z_from, e + z_from) >= c.floor_gap_m
+    ok = (n >= c.min_stair_cells) & (~floor_reached | ((det > 1e-3) & (rise >= c.min_rise)))
+    near = jnp.linalg.norm(pose[:2] - far) <= c.landing_look
+    left = pose[:2] + c.beyond_stair * jnp.stack([jnp.cos(pose[3]), -jnp.sin(pose[3])])
+    out = jnp.where(floor_reached, c.beyond_stair, 0.0)
+    way = Rect(far + u * out / 2, u, out / 2, wide, n.astype(jnp.int32))
+    return jnp.where(floor_reached, far + out * u, jnp.where(near, left, far)), ok, way
 
 
 def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
@@ -346,6 +415,7 @@ class FloorStairTopology:
             belief=jnp.zeros((F, M, M), jnp.uint8), stair_map=jnp.zeros((F, M, M), bool),
             stair_z=jnp.full((F, M, M), jnp.nan, jnp.float32),
             climb_map=jnp.zeros((M, M), bool), climb_z=jnp.full((M, M), jnp.nan, jnp.float32),
+            climb_seen=jnp.zeros((M, M), bool), climb_seen_z=jnp.full((M, M), jnp.nan, jnp.float32),
             stair_cells=i32(0, F),
             explored_cells=i32(0, F), last_gain_frame=i32(0, F), frames_on_floor=i32(0, F),
             done=jnp.zeros(F, bool),
@@ -384,18 +454,36 @@ class FloorStairTopology:
 
     def choose_goal(self, topo, explorer_goal):
         """The policy switcher: (goal (row, col) in cells, stop). ExploringFloor: the 2D explorer's
-        goal (any explorer, given as a global goal); GoingToStair: c_{k*}; OnStair: the far end of
-        the centre line; AllExplored: stop where the agent is."""
-        k, s = jnp.maximum(topo.target, 0), jnp.maximum(topo.stair, 0)
-        rects = edge_rects(topo)
+        goal (any explorer, given as a global goal); GoingToStair: c_{k*}; OnStair: past the far
+        end of the stair, as the heights of its cells seen show it (``climb_goal``: a turning
+        stair's next flight too), else (no heights) past the far end of its rectangle's centre
+        line; AllExplored: stop where the agent is."""
+        k = jnp.maximum(topo.target, 0)
         here = topo.pose[:2]
         to_stair = jnp.where(topo.target >= 0, topo.centre[k], here)
-        climb = on_stair_goal(jax.tree.map(lambda a: a[s], rects), topo.entrance[s],
-                              self.config.beyond_stair)
+        climb, _ = self.climb(topo)
         goal = jnp.select([topo.state == EXPLORING_FLOOR, topo.state == GOING_TO_STAIR,
                            topo.state == ON_STAIR],
                           [jnp.asarray(explorer_goal, jnp.float32), to_stair, climb], here)
         return goal, topo.state == ALL_EXPLORED
+
+    def climb(self, topo):
+        """OnStair's goal and the way the planner may take to it (a Rect of cells freed on the map
+        it plans on): past the far end the heights of the stair's cells seen show (any stair
+        shape, ``climb_goal``), else past the far end of its rectangle's centre line."""
+        c = self.config
+        s, f, n = jnp.maximum(topo.stair, 0), jnp.maximum(topo.floor, 0), min(c.M, CLIMB_WINDOW)
+        rect = jax.tree.map(lambda a: a[s], edge_rects(topo))
+        tl = window_at(rect.centre, n, c.M)
+        cut = lambda a: jax.lax.dynamic_slice(a, tl, (n, n))
+        seen = cut(topo.climb_seen) | (cut(topo.stair_map[f]) & inside_rectangle(cell_centres(n, n, tl), rect,
+                                                                                 c.match_margin))
+        z = jnp.where(cut(topo.climb_seen) & jnp.isfinite(cut(topo.climb_seen_z)), cut(topo.climb_seen_z),
+                      cut(topo.stair_z[f]))
+        by_height, ok, way = climb_goal(seen, z, topo.pose, topo.z[f], c, tl)
+        line = Rect(rect.centre, rect.axis, rect.half_len + c.beyond_stair, rect.half_wid, rect.cells)
+        pick = lambda a, b: jnp.where(ok, a, b)
+        return pick(by_height, on_stair_goal(rect, topo.entrance[s], c.beyond_stair)), jax.tree.map(pick, way, line)
 
     # --- the pieces of one frame ---
     def _step(self, topo, pose, belief, stair_obs, stair_z, coverage):
@@ -533,8 +621,7 @@ class FloorStairTopology:
     def _refit_climbed(self, topo, stair_obs, stair_z):
         c = self.config
         s = topo.stair
-        M = topo.climb_map.shape[0]
-        rc = jnp.stack(jnp.meshgrid(jnp.arange(M), jnp.arange(M), indexing="ij"), -1) + 0.5
+        rc = cell_centres(topo.climb_map.shape[0])
         old = jax.tree.map(lambda a: a[s], edge_rects(topo))
         exit_dir = -topo.entrance[s] * old.axis
         along, across = along_across(rc, old.centre, exit_dir)          # along: towards the exit
@@ -558,7 +645,8 @@ class FloorStairTopology:
         rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(fit.cells >= c.min_stair_cells, v, a[s])),
                             edge_rects(topo), refit)
         return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
-                       half_wid=rect.half_wid, cells=rect.cells)
+                       half_wid=rect.half_wid, cells=rect.cells, climb_seen=topo.climb_seen | stair_obs,
+                       climb_seen_z=jnp.where(stair_obs & jnp.isfinite(stair_z), stair_z, topo.climb_seen_z))
 
     def _transition(self, topo, rc, coverage):
         """Algorithm 2 (Cond 1-4) with f_done, g_all_visited and e_on_stair, plus the failed-attempt
@@ -578,8 +666,12 @@ class FloorStairTopology:
         rects = edge_rects(topo)
         at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
         climbed = jnp.maximum(topo.stair, 0)
-        e_on_stair = jnp.where(on, (topo.stair >= 0) & on_climbed_stair(rc, at(topo.stair), topo.entrance[climbed],
-                                                                        c.on_stair_margin, c.match_margin),
+        n = min(c.M, 2 * math.ceil(c.on_stair_margin) + 2)           # a turning stair's next flight:
+        tl = window_at(rc, n, c.M)                                      # on a stair cell seen from on it
+        near = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1) <= c.on_stair_margin ** 2
+        on_seen = jnp.any(jax.lax.dynamic_slice(topo.climb_seen, tl, (n, n)) & near)
+        e_on_stair = jnp.where(on, (topo.stair >= 0) & (on_seen | on_climbed_stair(
+                                   rc, at(topo.stair), topo.entrance[climbed], c.on_stair_margin, c.match_margin)),
                                (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin))
         cond1 = exploring & f_done & ~all_visited
         cond4 = exploring & f_done & all_visited
@@ -601,6 +693,7 @@ class FloorStairTopology:
         side = entrance_side(rc, topo.centre[k], topo.axis[k])
         return replace(
             topo, state=state, target=k_star, climb_map=topo.climb_map & ~cond2,
+            climb_seen=topo.climb_seen & ~cond2,
             stair=jnp.where(cond2, k_star, jnp.where(cond3, -1, topo.stair)),
             entrance=topo.entrance.at[k].set(jnp.where(cond2, side, topo.entrance[k])),
             arriving=jnp.where(cond3, topo.stair, jnp.where(fail_climb, -1, topo.arriving)),

@@ -40,9 +40,10 @@ def as_jnp(tree):
 # --- kernels against numpy references ------------------------------------------------------------
 def planning_belief_np(topo, belief, margin, beyond):
     """The floor's stair cells are obstacles except those of the stair headed for (GoingToStair:
-    the target, OnStair: the stair) within its rectangle grown by ``margin``; in OnStair its
-    rectangle lengthened by ``beyond`` at both ends is free too. Also returns the cells within
-    1e-3 of those rectangles' borders (float32 against float64 may differ there)."""
+    the target, OnStair: the stair) within its rectangle grown by ``margin``; in OnStair the stair
+    cells seen from on it and (no heights known) its rectangle lengthened by ``beyond`` at both
+    ends are free too. Also returns the cells within 1e-3 of those rectangles' borders (float32
+    against float64 may differ there)."""
     M = belief.shape[0]
     state = int(topo.state)
     k = int(topo.stair) if state == T.ON_STAIR else int(topo.target) if state == T.GOING_TO_STAIR else -1
@@ -59,7 +60,7 @@ def planning_belief_np(topo, belief, margin, beyond):
     free = stairs & (along <= hl + margin) & (across <= hw + margin)
     near = (np.abs(along - hl - margin) < 1e-3) | (np.abs(across - hw - margin) < 1e-3)
     if state == T.ON_STAIR:
-        free |= (along <= hl + beyond) & (across <= hw)
+        free |= ((along <= hl + beyond) & (across <= hw)) | np.asarray(topo.climb_seen)
         near |= (np.abs(along - hl - beyond) < 1e-3) | (np.abs(across - hw) < 1e-3)
     return np.where(free, out & ~np.uint8(OBSTACLE), out), near
 
@@ -72,6 +73,7 @@ def random_topology(rng, M, F=3, S=4):
         stair=jnp.int32(rng.integers(-1, t.valid.shape[0])),
         target=jnp.int32(rng.integers(-1, t.valid.shape[0])),
         stair_map=jnp.asarray(rng.random(t.stair_map.shape) < 0.1),
+        climb_seen=jnp.asarray(rng.random(t.climb_seen.shape) < 0.05),
         centre=jnp.asarray(rng.uniform(0, M, t.centre.shape), jnp.float32),
         axis=jnp.asarray(ax / np.linalg.norm(ax, axis=1, keepdims=True), jnp.float32),
         half_len=jnp.asarray(rng.uniform(2, M / 3, t.half_len.shape), jnp.float32),
@@ -149,6 +151,22 @@ def test_two_floor_building_explored_end_to_end(buildings):
             obst = (np.asarray(topo.belief[i]) & OBSTACLE) > 0
             assert np.all((b.cells[fl][obst] & 3) > 0)                # OCCUPIED | OUTSIDE
             assert np.all(b.cells[fl][(np.asarray(topo.belief[i]) & VISITED) > 0] & NAVIGABLE)
+
+
+def test_turning_stairs_are_climbed(tmp_path):
+    """Nearest Frontier inside the topology climbs an L and a U stair imported from meshes (2D
+    sensing: the stair cells seen and their heights): OnStair follows the heights seen onto the
+    landing, turns there to see the next flight and leaves past its top; both floors explored."""
+    from envs.mesh_import import load_building_meshes
+    from tests.test_building import turning_stair_mesh
+    for kind in "LU":
+        turning_stair_mesh(kind).export(tmp_path / f"{kind}.ply")
+    bs, _ = load_building_meshes(tmp_path, "z", multiple=WORLD.L)
+    assert [len(b.stair_on) for b in bs] == [3, 3]
+    run = jax.jit(lambda k, bb: run_building_episodes(MFW, bb, nearest_frontier(MFW.world), k))
+    out = jax.device_get(run(jax.random.PRNGKey(0), as_jnp(stack_buildings(bs))))
+    assert np.all(out["floors_reached"] == 2) and np.all(out["all_explored"])
+    assert np.all(out["coverage"] > 0.9), out["coverage"]
 
 
 def test_depth_sensing_maps_the_floor_and_a_stair(buildings):

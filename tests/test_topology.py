@@ -446,6 +446,43 @@ def test_on_stair_goal_hand_made():
     assert not bool(T.inside_rectangle(jnp.array([10 - 0.8 * 2.5, 20 + 0.6 * 2.5]), rect, 0.1))
 
 
+def l_stair_heights():
+    """An L stair on the 64 x 64 grid (0.05 m cells) from z 0 to 3: a flight rising along +col
+    (rows 10-20, cols 10-30, 0 -> 1.35 m), a landing at 1.5 m (rows 10-20, cols 30-40) and a flight
+    along +row (rows 20-44, cols 30-40, 1.5 -> 3 m); NaN off the stair."""
+    z = np.full((M, M), np.nan, np.float32)
+    r, c = np.mgrid[:M, :M]
+    a, land, b = (r >= 10) & (r < 20) & (c >= 10) & (c < 30), (r >= 10) & (r < 20) & (c >= 30) & (c < 40), \
+        (r >= 20) & (r < 44) & (c >= 30) & (c < 40)
+    z[a] = 0.15 * np.floor((c[a] - 10) / 2.2)
+    z[land] = 1.5
+    z[b] = 1.5 + 0.125 * (np.floor((r[b] - 20) / 2.0) + 1)
+    return z, a, land, b
+
+
+def test_climb_goal_follows_a_turning_stair():
+    """OnStair's goal by the heights seen: with a flight and its landing seen, the landing (short of
+    the next floor), and once the agent is on it a point to its left (it turns to look); with the
+    whole L seen, past the top of its second flight along that flight; going down from the top, the
+    landing first, then past the foot of the first flight."""
+    z, a, land, b = l_stair_heights()
+    goal = jax.jit(lambda seen, pose, z_from: T.climb_goal(seen, jnp.asarray(z), pose, z_from, CFG))
+    pose = lambda r, c, yaw=0.0, h=0.0: jnp.array([r, c, h, yaw], jnp.float32)
+    g, ok, _ = goal(jnp.asarray(a | land), pose(15, 12), 0.0)
+    assert ok and np.allclose(g, [15, 35], atol=0.5)                      # the landing's centre
+    g, ok, _ = goal(jnp.asarray(a | land), pose(15, 35, yaw=0.0, h=1.5), 0.0)
+    assert ok and np.allclose(g, [15 + CFG.beyond_stair, 35], atol=1e-3)  # heading +col: left is +row
+    g, ok, way = goal(jnp.asarray(a | land | b), pose(15, 35, h=1.5), 0.0)
+    assert ok and g[0] > 44 + CFG.beyond_stair - 2 and 33 < g[1] < 37     # past the top, along +row
+    assert float(way.axis[0]) > 0.99 and 3.5 < float(way.half_wid) < 6.5
+    g, ok, _ = goal(jnp.asarray(b | land), pose(43, 35, h=3.0), 3.0)       # down: the landing first
+    assert ok and np.allclose(g, [15, 35], atol=0.5)
+    g, ok, _ = goal(jnp.asarray(a | land | b), pose(15, 35, h=1.5), 3.0)
+    assert ok and g[1] < 10 - CFG.beyond_stair + 2 and 13 < g[0] < 17      # then past the foot
+    g, ok, _ = goal(jnp.zeros((M, M), bool), pose(15, 35), 0.0)
+    assert not ok                                                          # nothing seen: the rectangle's
+
+
 # --- cases that must not break it ------------------------------------------------------------------
 def test_unreachable_stair():
     other = np.zeros((M, M), bool)
