@@ -44,6 +44,7 @@ from envs.pytree import pytree_dataclass, replace
 from envs.sensor import EXPLORED
 
 CLIMB_WINDOW = 200   # cells (10 m) round a climbed stair's centre where its goal is looked for
+
 # S_t, the FSM's states (Algorithm 2)
 EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, ALL_EXPLORED = 0, 1, 2, 3
 STATES = ("ExploringFloor", "GoingToStair", "OnStair", "AllExplored")
@@ -263,10 +264,11 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0)):
     e = jnp.max(jnp.where(known, h, -jnp.inf))
     g, det, _ = height_gradient(known & (h >= e - c.climb_band_m), h)
     top = known & (h >= e - 0.1)
-    _, _, far = height_gradient(top, h)
+    centres = cell_centres(*known.shape)
+    far = jnp.sum(jnp.where(top[..., None], centres, 0.0), (0, 1)) / jnp.maximum(jnp.sum(top), 1)
     rise = jnp.sqrt(jnp.sum(g * g))
     u = g / jnp.maximum(rise, 1e-9)
-    across = jnp.sum((cell_centres(*known.shape) - far) * jnp.stack([-u[1], u[0]]), -1)
+    across = jnp.sum((centres - far) * jnp.stack([-u[1], u[0]]), -1)
     wide = half_extent(jnp.sum(jnp.where(top, across ** 2, 0.0)) / jnp.maximum(jnp.sum(top), 1))
     far = far + jnp.asarray(top_left, jnp.float32)
     floor_reached = jnp.where(up, e - z_from, e + z_from) >= c.floor_gap_m

@@ -452,6 +452,26 @@ def test_mesh_import_of_a_turning_stair(kind, tmp_path):
     np.testing.assert_array_equal(got.stair_steps, b.stair_steps)
 
 
+@pytest.mark.parametrize("kind", ["straight", "U"])
+def test_stair_height_map_matches_height_at(kind, buildings, tmp_path):
+    """The numpy stair_height map (the 2D sensor's stair heights) equals the JAX ramp
+    (``height_at``) at the centres of the stair cells of every floor, to float16's precision."""
+    if kind == "U":
+        turning_stair_mesh("U").export(tmp_path / "u.ply")
+        b = load_building_mesh(tmp_path / "u.ply", up="z")
+    else:
+        b = buildings[3]
+    h = jax.jit(jax.vmap(height_at, (None, None, 0, 0)))
+    rng = np.random.default_rng(0)
+    for f in range(int(b.n_floors)):
+        rr, cc = np.nonzero(np.isfinite(b.stair_height[f].astype(np.float32)))
+        assert len(rr) > 100
+        i = rng.choice(len(rr), 200)
+        x, y = (np.asarray(b.origin)[k] + (v[i] + 0.5) * float(b.resolution) for k, v in ((0, cc), (1, rr)))
+        got = h(b, f, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))
+        np.testing.assert_allclose(b.stair_height[f, rr[i], cc[i]].astype(np.float32), got, atol=0.01)
+
+
 def test_make_building_starts_central_and_clear_of_the_stairs():
     cells = np.full((1, 64, 64), OUTSIDE, np.uint8)
     cells[0, 8:56, 8:56] = 0                                   # a 2.4 m room, no stairs
