@@ -127,14 +127,15 @@ def stair_mask(b, s):
 
 
 def stair_walls(pieces, lower, origin, resolution, M):
-    """(stair, wall) bool [M, M] of one stair on one of its floors; ``pieces`` its dicts (x, y,
+    """(stair, wall, opening) bool [M, M] of one stair on one of its floors; ``pieces`` its dicts (x, y,
     axis, length, width) in climbing order: one for a straight stair, flights and landings for a
     turning one. ``stair`` is their footprint (gaps of a few cells between consecutive pieces
     closed); a RING-cell railing walls it but at the end at this floor's height (the first
     piece's entrance on the lower floor, the last one's exit on the upper), and a divider stands
     between pieces that do not follow each other (a U stair's two flights), carved out of both:
     an agent steps onto the stair only at that end, never from a flight's side nor from one
-    flight onto the other."""
+    flight onto the other. ``opening`` is the open end's cells outside the footprint (kept free of
+    the walls of a stair stacked above or below it in one stairwell)."""
     rect = lambda c, axis, length, width: rect_mask(np.asarray(c, float), np.asarray(axis, float),
                                                     length, width, origin, resolution, M)
     masks = [rect((st["x"], st["y"]), st["axis"], st["length"], st["width"]) for st in pieces]
@@ -154,7 +155,7 @@ def stair_walls(pieces, lower, origin, resolution, M):
     opening = rect(tip, axis, t + resolution, end["width"])          # not beside a flight it does not join
     opening &= ~np.any([near[j] for j in range(len(pieces)) if abs(j - e) >= 2] or [np.zeros_like(stair)], 0)
     wall = ndimage.binary_dilation(stair, disk(RING)) & ~stair & ~opening
-    return stair & ~divider, wall | divider
+    return stair & ~divider, wall | divider, opening
 
 
 # ------------------------------------------------------------------------ agent motion (JAX)
@@ -177,29 +178,40 @@ def _ramp(b, floor, x, y):
     return on, b.stair_z[:, 0] + t * (b.stair_z[:, 1] - b.stair_z[:, 0])
 
 
-def height_at(b, floor, x, y):
-    """Height (m) of the ground under (x, y) for an agent on ``floor``: the floor's height, or on
-    a stair (a piece of one) joining ``floor`` its ramp (``_ramp``)."""
+def _piece(b, floor, x, y, z):
+    """(on a piece, which, its ramp there) under (x, y) for an agent on ``floor`` at height ``z``
+    (None: the floor's): of the pieces joining ``floor`` there, the one whose ramp is nearest z,
+    so that in a stairwell with stairs stacked in plan the agent stays on the flight it walks."""
+    on, ramp = _ramp(b, floor, x, y)
+    z = b.floor_z[floor] if z is None else z
+    i = jnp.argmin(jnp.where(on, jnp.abs(ramp - z), jnp.inf))
+    return jnp.any(on), i, ramp[i]
+
+
+def height_at(b, floor, x, y, z=None):
+    """Height (m) of the ground under (x, y) for an agent on ``floor`` (at height ``z``; None: the
+    floor's): the floor's height, or on a stair (a piece of one) joining ``floor`` its ramp
+    (``_ramp``; of stacked pieces the nearest z, ``_piece``)."""
     if b.stair_on.shape[0] == 0:
         return b.floor_z[floor]
-    on, ramp = _ramp(b, floor, x, y)
-    return jnp.where(jnp.any(on), ramp[jnp.argmax(on)], b.floor_z[floor])
+    on, _, ramp = _piece(b, floor, x, y, z)
+    return jnp.where(on, ramp, b.floor_z[floor])
 
 
-def step_pose(b, floor, x, y, yaw):
-    """The agent moved to (x, y, yaw) on ``floor`` (the 2D planner's move, collision-checked on
-    that floor's map): returns (pose (x, y, z, yaw) float32 [4], floor index). On a stair the
-    floor index is the stair's upper floor where the ground is at least halfway up from the lower
-    floor's height to the upper's (a straight stair's upper half; a turning stair's from its
-    middle landing), else its lower floor; z follows the stair (``height_at``)."""
+def step_pose(b, floor, x, y, yaw, z=None):
+    """The agent, at height ``z`` (None: the floor's), moved to (x, y, yaw) on ``floor`` (the 2D
+    planner's move, collision-checked on that floor's map): returns (pose (x, y, z, yaw) float32
+    [4], floor index). On a stair the floor index is the stair's upper floor where the ground is
+    at least halfway up from the lower floor's height to the upper's (a straight stair's upper
+    half; a turning stair's from its middle landing), else its lower floor; z follows the stair
+    (``height_at``: of pieces stacked in plan, the one nearest the agent's z)."""
     if b.stair_on.shape[0] == 0:
         return jnp.stack([x, y, b.floor_z[floor], yaw]).astype(jnp.float32), jnp.int32(floor)
-    on, ramp = _ramp(b, floor, x, y)
-    i = jnp.argmax(on)
+    on, i, ramp = _piece(b, floor, x, y, z)
     f0, f1 = b.stair_floors[i, 0], b.stair_floors[i, 1]
-    upper = ramp[i] >= (b.floor_z[f0] + b.floor_z[f1]) / 2
-    floor = jnp.where(jnp.any(on), b.stair_floors[i, upper.astype(jnp.int32)], floor)
-    z = jnp.where(jnp.any(on), ramp[i], b.floor_z[floor])
+    upper = ramp >= (b.floor_z[f0] + b.floor_z[f1]) / 2
+    floor = jnp.where(on, b.stair_floors[i, upper.astype(jnp.int32)], floor)
+    z = jnp.where(on, ramp, b.floor_z[floor])
     return jnp.stack([x, y, z, yaw]).astype(jnp.float32), floor.astype(jnp.int32)
 
 
@@ -580,20 +592,21 @@ def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.
 
 def _with_stair_height(b) -> Building:
     """``b`` with its stair_height map: each piece's ramp (``height_at``) at its cells' centres on
-    both floors it joins (the first piece where they overlap)."""
+    both floors it joins (where pieces overlap, the first nearest that floor's height)."""
     F, M = b.cells.shape[:2]
     h = np.full((F, M, M), np.nan, np.float32)
     res, o = float(b.resolution), np.asarray(b.origin, np.float64)
     x = o[0] + (np.arange(M) + 0.5) * res
     y = o[1] + (np.arange(M) + 0.5) * res
-    for s in reversed(range(len(b.stair_on))):
+    for s in range(len(b.stair_on)):
         along = (x[None, :] - b.stair_centre[s, 0]) * b.stair_axis[s, 0] + \
             (y[:, None] - b.stair_centre[s, 1]) * b.stair_axis[s, 1] + b.stair_length[s] / 2
         t = np.clip(along / b.stair_length[s], 0.0, 1.0)
         ramp = b.stair_z[s, 0] + t * (b.stair_z[s, 1] - b.stair_z[s, 0])
         on = stair_mask(b, s)
         for f in b.stair_floors[s]:
-            h[f] = np.where(on, ramp, h[f])
+            z = b.floor_z[f]
+            h[f] = np.where(on & ~(np.abs(h[f] - z) <= np.abs(ramp - z)), ramp, h[f])
     return dataclasses.replace(b, stair_height=h.astype(np.float16))
 
 

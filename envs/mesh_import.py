@@ -357,13 +357,14 @@ def load_building_mesh(path, up="auto", *, M=None, origin=None, resolution=CELL_
         occ = np.zeros((M, M), bool)
         for dz in slice_heights:
             occ |= section_occupancy(mesh, floor_z[f] + dz, origin, resolution, M)
-        stair = np.zeros((M, M), bool)
+        stair, rails, opening = (np.zeros((M, M), bool) for _ in range(3))
         for pieces in stairs:
             if f in pieces[0]["floors"]:
-                cells_, wall = stair_walls(pieces, f == pieces[0]["floors"][0], origin, resolution, M)
+                cells_, wall, open_ = stair_walls(pieces, f == pieces[0]["floors"][0], origin, resolution, M)
                 stair |= cells_
-                occ |= wall
-        occ &= ~stair
+                rails |= wall
+                opening |= open_          # a stair stacked on another: its railing leaves their ends open
+        occ = (occ | (rails & ~opening)) & ~stair
         cells[f] = np.where(occ, OCCUPIED, np.where(floor_mask[f] | stair, 0, OUTSIDE))
         cells[f] |= np.where(stair, STAIR, 0).astype(np.uint8)
     joined = {0}

@@ -201,7 +201,7 @@ class MultiFloorWorld:
     def _sense_and_perceive(self, state, building, scene, key):
         """(state, the frame as a robot records it: depth, labels, pose)."""
         x, y = world_xy(state.world.pose, building.origin, building.resolution)
-        pose, floor = step_pose(building, state.floor, x, y, state.world.pose[2])
+        pose, floor = step_pose(building, state.floor, x, y, state.world.pose[2], state.pose[2])
         # the agent's cells from its world pose, as a robot's runtime has them (bit for bit)
         ws = replace(state.world, pose=cell_pose(pose, building.origin, building.resolution))
         frame_map, stair_obs, stair_z, (d, label) = self.sense(building, scene, floor, ws.pose, pose, key)
@@ -236,6 +236,7 @@ class MultiFloorWorld:
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         rc_pose = jnp.concatenate([start, yaw[None]])
         state = self.initial_state(rc_pose, self.frames_per_floor * building.n_floors, f)
+        state = replace(state, pose=state.pose.at[2].set(building.floor_z[f]))   # z before the first step
         return self._sense_and_perceive(state, building, scene, k_sense)
 
     def observe(self, state):

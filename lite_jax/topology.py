@@ -18,8 +18,10 @@ Beyond the paper (robustness): a floor change must persist ``floor_confirm`` fra
 lies ``floor_gap_m`` from every known one (a jumping z makes no phantom floors); a stair that is
 not approached for ``stall_frames`` frames, or whose climb changes no floor, counts a failed
 attempt and after ``max_fails`` is unreachable; a floor with nothing left but traversed stairs
-routes through them to the nearest floor with work left; GoingToStair with no stair to go to is
-AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
+routes through them to the nearest floor with work left; a stair seen from both its floors
+before it is climbed is one edge, resolved, where the heights seen join the two floors; stair
+cells below the floor are a stair apart from those above it (stairs stacked in one stairwell);
+GoingToStair with no stair to go to is AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
 OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
 seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it
 (the agent stays OnStair within match_margin past the refitted entrance end);
@@ -80,6 +82,8 @@ class TopologyConfig:
                                     # the lowest, going down) give the climb's direction there
     landing_look: float = 10.0      # OnStair: within this of the highest cells seen, short of a floor
                                     # (a landing), the agent turns to look for the next flight
+    down_m: float = 0.1             # stair cells this far below the floor go down from it: a stair
+                                    # of their own (stacked under the one going up in a stairwell)
 
     @property
     def min_rise(self):
@@ -114,9 +118,10 @@ class Topology:
     stair_map: jnp.ndarray        # bool [F, M, M] l_t: stair cells seen on the floor
     stair_z: jnp.ndarray          # float32 [F, M, M] world z of the stair seen in each cell (NaN: none / unknown)
     climb_map: jnp.ndarray        # bool [M, M] cells of the stair being climbed seen from on it (OnStair)
-    climb_z: jnp.ndarray          # float32 [M, M] their z
+    climb_z: jnp.ndarray          # float32 [M, M] their z, as first seen (NaN: none)
     climb_seen: jnp.ndarray       # bool [M, M] every stair cell seen from on the stair being climbed
-    climb_seen_z: jnp.ndarray     # float32 [M, M] their z
+    climb_seen_z: jnp.ndarray     # float32 [M, M] their z, as first seen: a flight stacked above
+                                  # the climbed one, seen higher later, does not replace it
     stair_cells: jnp.ndarray      # int32 [F] stair map cells when its edges were last refreshed
     explored_cells: jnp.ndarray   # int32 [F]
     last_gain_frame: jnp.ndarray  # int32 [F] frame of the last new explored cell
@@ -131,6 +136,8 @@ class Topology:
     half_len: jnp.ndarray         # float32 [S] half the rectangle along the run
     half_wid: jnp.ndarray         # float32 [S] half its width (the entrance / exit side)
     cells: jnp.ndarray            # int32 [S] cells of the component the rectangle was fitted to
+    z_lo: jnp.ndarray             # float32 [S] lowest / highest stair height seen in that component
+    z_hi: jnp.ndarray             # float32 [S] (NaN: unknown)
     entrance: jnp.ndarray         # float32 [S] entrance side along axis (+1 / -1), set on entering
     visited: jnp.ndarray          # bool [S]
     fails: jnp.ndarray            # int32 [S] failed attempts
@@ -243,13 +250,13 @@ def window_at(centre, size, M):
     return jnp.clip(jnp.floor(centre).astype(jnp.int32) - size // 2, 0, M - size)
 
 
-def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0)):
+def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     """OnStair's goal from the heights ``z`` of the climbed stair's cells seen (``seen``; a window
     at ``top_left`` of the map), from the farthest of them along the climb: the highest going up,
-    the lowest going down (they lie below ``z_from``, the floor left). Where those reach another
-    floor's height (``floor_gap_m`` from z_from): ``beyond_stair`` past them along the climb's
-    direction there (the gradient of the heights within ``climb_band_m`` of them), a flight's far
-    end. Short of it (a landing, or a flight seen only in part): those cells themselves, and once
+    the lowest going down (``up``; None: as the heights' mean lies above or below ``z_from``, the
+    floor left). Where those reach another floor's height (``floor_gap_m`` from z_from):
+    ``beyond_stair`` past them along the climb's direction there (the gradient of the heights
+    within ``climb_band_m`` of them), a flight's far end. Short of it (a landing, or a flight seen only in part): those cells themselves, and once
     the agent is within ``landing_look`` of them a point ``beyond_stair`` to its left, so it turns
     and sees the next flight of a turning stair. Returns (goal (row, col), ok, the way out: a
     Rect from the far cells to the goal, as wide as they are): not ok where fewer than
@@ -259,7 +266,7 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0)):
     known = seen & jnp.isfinite(z)
     n = jnp.sum(known)
     zk = jnp.where(known, z, 0.0)
-    up = jnp.sum(zk) >= z_from * n
+    up = jnp.sum(zk) >= z_from * n if up is None else up
     h = jnp.where(up, zk, -zk)                                          # grows along the climb
     e = jnp.max(jnp.where(known, h, -jnp.inf))
     g, det, _ = height_gradient(known & (h >= e - c.climb_band_m), h)
@@ -280,17 +287,51 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0)):
     return jnp.where(floor_reached, far + out * u, jnp.where(near, left, far)), ok, way
 
 
-def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
-    """The components of a stair map with at least ``min_cells`` cells, as rectangles
-    (``fit_rectangle``, with the heights ``z``): cells 8-connected once the map is grown by ``join``
-    cells (so gaps up to 2 x join cells are bridged); the first K in raster order of the grown
-    component's first cell (``cells`` 0: none)."""
+def stair_components(stair_map, K, min_cells, join=0, below=None):
+    """bool [K, h, w]: the components of a stair map with at least ``min_cells`` cells, 8-connected
+    once the map is grown by ``join`` cells (so gaps up to 2 x join cells are bridged); the first K
+    in raster order of the grown component's first cell (empty: none). With ``below`` (bool [h, w]:
+    the cells of a stair going down from the floor) [2K, h, w]: each component's cells not below,
+    then those below, each kept if it has ``min_cells`` (stairs stacked in one stairwell: the one
+    going up from the floor and the one coming up to it are one component in plan)."""
     grown = stair_map if join == 0 else jax.lax.reduce_window(
         stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
     lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
     n = lab.size
     rep = jnp.nonzero(frontier.cluster_sizes(lab) >= max(min_cells, 1), size=K, fill_value=n)[0]
-    return fit_rectangle(lab[None] == rep[:, None, None], z, min_rise)
+    comps = lab[None] == rep[:, None, None]
+    if below is None:
+        return comps
+    parts = jnp.concatenate([comps & ~below, comps & below])
+    return parts & (jnp.sum(parts, (-2, -1)) >= max(min_cells, 1))[:, None, None]
+
+
+def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
+    """``stair_components`` as rectangles (``fit_rectangle``, with the heights ``z``; ``cells`` 0:
+    none)."""
+    return fit_rectangle(stair_components(stair_map, K, min_cells, join), z, min_rise)
+
+
+def height_range(mask, z):
+    """(lowest, highest) of the heights ``z`` [h, w] known in the cells ``mask`` [..., h, w]
+    (NaN where none is known)."""
+    known = mask & jnp.isfinite(z)
+    lo = jnp.min(jnp.where(known, z, jnp.inf), (-2, -1))
+    hi = jnp.max(jnp.where(known, z, -jnp.inf), (-2, -1))
+    return jnp.where(jnp.isfinite(lo), lo, jnp.nan), jnp.where(jnp.isfinite(hi), hi, jnp.nan)
+
+
+def joins_floors(lo, hi, z_from, z_to, floor_z, config):
+    """Whether stair heights seen from the floor at ``z_from`` (the range [lo, hi]) belong to a
+    stair from it to the floor at ``z_to``: they lie between the two floors (within floor_tol_m),
+    their middle is on z_to's side of z_from, and no known floor (``floor_z``, NaN: none) lies
+    between the two. False where the heights are unknown."""
+    tol = config.floor_tol_m
+    lo, hi, z_from, z_to = jnp.broadcast_arrays(lo, hi, z_from, z_to)
+    a, b = jnp.minimum(z_from, z_to), jnp.maximum(z_from, z_to)
+    between = jnp.any((floor_z > a[..., None] + tol) & (floor_z < b[..., None] - tol), -1)
+    towards = ((lo + hi) / 2 - z_from) * (z_to - z_from) > 0
+    return (lo >= a - tol) & (hi <= b + tol) & towards & ~between
 
 
 def along_across(p, centre, axis):
@@ -424,7 +465,8 @@ class FloorStairTopology:
             valid=jnp.zeros(S, bool), floor_a=i32(-1, S), floor_b=i32(-1, S),
             centre=jnp.zeros((S, 2), jnp.float32), axis=jnp.tile(jnp.array([1.0, 0.0]), (S, 1)),
             half_len=jnp.zeros(S, jnp.float32), half_wid=jnp.zeros(S, jnp.float32),
-            cells=i32(0, S), entrance=jnp.ones(S, jnp.float32), visited=jnp.zeros(S, bool),
+            cells=i32(0, S), z_lo=jnp.full(S, jnp.nan, jnp.float32), z_hi=jnp.full(S, jnp.nan, jnp.float32),
+            entrance=jnp.ones(S, jnp.float32), visited=jnp.zeros(S, bool),
             fails=i32(0, S), unreachable=jnp.zeros(S, bool),
             state=i32(EXPLORING_FLOOR), floor=i32(-1), target=i32(-1), stair=i32(-1),
             frames_in_state=i32(0), frame=i32(0), pose=jnp.zeros(4, jnp.float32),
@@ -482,7 +524,13 @@ class FloorStairTopology:
                                                                                  c.match_margin))
         z = jnp.where(cut(topo.climb_seen) & jnp.isfinite(cut(topo.climb_seen_z)), cut(topo.climb_seen_z),
                       cut(topo.stair_z[f]))
-        by_height, ok, way = climb_goal(seen, z, topo.pose, topo.z[f], c, tl)
+        # up or down: to the floor it leads to, else as its heights seen from its floor
+        other = jnp.where(topo.floor_a[s] == f, topo.floor_b[s], topo.floor_a[s])
+        mid = (topo.z_lo[s] + topo.z_hi[s]) / 2
+        up = jnp.where(other >= 0, topo.z[jnp.maximum(other, 0)] > topo.z[f], mid >= topo.z[f])
+        mean_up = jnp.sum(jnp.where(seen & jnp.isfinite(z), z - topo.z[f], 0.0)) >= 0
+        up = jnp.where((other >= 0) | jnp.isfinite(mid), up, mean_up)
+        by_height, ok, way = climb_goal(seen, z, topo.pose, topo.z[f], c, tl, up)
         line = Rect(rect.centre, rect.axis, rect.half_len + c.beyond_stair, rect.half_wid, rect.cells)
         pick = lambda a, b: jnp.where(ok, a, b)
         return pick(by_height, on_stair_goal(rect, topo.entrance[s], c.beyond_stair)), jax.tree.map(pick, way, line)
@@ -556,7 +604,9 @@ class FloorStairTopology:
     def _grow_edges(self, topo, on_floor, rc):
         """Algorithm 1 lines 11-13, when the floor's stair map has grown: each stair component of l_t
         is matched to an edge seen from this floor (its centre in the other's rectangle, grown by
-        match_margin) or to a traversed edge leading here (its centre inside that rectangle), else
+        match_margin), to a traversed edge leading here (its centre inside that rectangle) or to an
+        edge seen from another floor whose heights and its own join the two floors (near as the
+        first; that edge is then resolved: it leads here, there is no stair to climb twice), else
         it is a new edge. The rectangle is refitted when the stair shows more cells from floor_a,
         also in OnStair while z is still at the floor: from the foot of a flight the agent sees all
         of it, where from beside it saw a corner (whose moments gave a skewed axis that walked the
@@ -568,36 +618,54 @@ class FloorStairTopology:
         may = on_floor & (topo.state != ALL_EXPLORED) & (cells != topo.stair_cells[f])
 
         def grow(topo):
-            inst = stair_instances(topo.stair_map[f], c.S, c.min_stair_cells, topo.stair_z[f],
-                                   c.min_rise, c.join_cells)
+            zf = topo.z[f]
+            down = lambda hi: hi < zf - c.down_m                    # False where unknown (NaN)
+            comps = stair_components(topo.stair_map[f], c.S, c.min_stair_cells, c.join_cells,
+                                     down(topo.stair_z[f]))
+            inst = fit_rectangle(comps, topo.stair_z[f], c.min_rise)
+            lo, hi = height_range(comps, topo.stair_z[f])
+            floor_z = jnp.where(topo.seen, topo.z, jnp.nan)
 
             def body(k, e):
-                rect, valid, fa, fb, overflow = e
+                rect, z_lo, z_hi, valid, fa, fb, visited, overflow = e
                 r = jax.tree.map(lambda a: a[k], inst)
                 ok = r.cells >= c.min_stair_cells
-                same = valid & (fa == f) & (inside_rectangle(r.centre, rect, c.match_margin)
-                                            | inside_rectangle(rect.centre, r, c.match_margin))
-                cross = valid & (fb == f) & inside_rectangle(r.centre, rect, 0.0)
-                match = same | cross
-                m = jnp.argmax(match)
-                refit = ok & jnp.any(match) & (fa[m] == f) & (r.cells > rect.cells[m])
+                near = inside_rectangle(r.centre, rect, c.match_margin) | inside_rectangle(rect.centre, r, c.match_margin)
+                # a part going down is not the stair going up from here, nor one coming up here
+                # from below the other way round (where heights are known)
+                z_a = topo.z[jnp.maximum(fa, 0)]
+                same = valid & (fa == f) & near & (jnp.isnan(hi[k]) | jnp.isnan(z_hi) | (down(hi[k]) == down(z_hi)))
+                cross = valid & (fb == f) & inside_rectangle(r.centre, rect, 0.0) \
+                    & (jnp.isnan(hi[k]) | (down(hi[k]) == (z_a < zf)))
+                # seen from its other floor before it is climbed: the heights of both views lie
+                # between the two floors (stacked stairs in one stairwell differ there)
+                twin = valid & (fa != f) & ((fb < 0) | (fb == f)) & near \
+                    & joins_floors(z_lo, z_hi, z_a, zf, floor_z, c) & joins_floors(lo[k], hi[k], zf, z_a, floor_z, c)
+                m = jnp.where(jnp.any(same), jnp.argmax(same), jnp.argmax(cross | twin))
+                match = jnp.any(same | cross | twin)
+                refit = ok & match & (fa[m] == f) & (r.cells > rect.cells[m])
+                both = ok & match & twin[m] & (fb[m] < 0)              # its other end: resolved
                 free = ~valid
-                add = ok & ~jnp.any(match) & jnp.any(free)
+                add = ok & ~match & jnp.any(free)
                 i = jnp.where(add, jnp.argmax(free), m)
                 write = add | refit
                 rect = jax.tree.map(lambda a, v: a.at[i].set(jnp.where(write, v, a[i])), rect, r)
-                return (rect, valid.at[i].set(valid[i] | add), fa.at[i].set(jnp.where(add, f, fa[i])),
-                        fb.at[i].set(jnp.where(add, -1, fb[i])),
-                        overflow | (ok & ~jnp.any(match) & ~jnp.any(free)))
+                return (rect, z_lo.at[i].set(jnp.where(write, lo[k], z_lo[i])),
+                        z_hi.at[i].set(jnp.where(write, hi[k], z_hi[i])),
+                        valid.at[i].set(valid[i] | add), fa.at[i].set(jnp.where(add, f, fa[i])),
+                        fb.at[i].set(jnp.where(add, -1, jnp.where(both, f, fb[i]))),
+                        visited.at[i].set(visited[i] | both),
+                        overflow | (ok & ~match & ~jnp.any(free)))
 
-            rect, valid, fa, fb, overflow = jax.lax.fori_loop(
-                0, c.S, body, (edge_rects(topo), topo.valid, topo.floor_a, topo.floor_b, topo.overflow))
+            rect, z_lo, z_hi, valid, fa, fb, visited, overflow = jax.lax.fori_loop(
+                0, 2 * c.S, body, (edge_rects(topo), topo.z_lo, topo.z_hi, topo.valid, topo.floor_a,
+                               topo.floor_b, topo.visited, topo.overflow))
             s = jnp.maximum(topo.stair, 0)
             refit = (topo.state == ON_STAIR) & (topo.stair >= 0) & (rect.cells[s] != topo.cells[s])
             side = entrance_side(rc, rect.centre[s], rect.axis[s])
             return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
-                           half_wid=rect.half_wid, cells=rect.cells, valid=valid, floor_a=fa,
-                           floor_b=fb, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
+                           half_wid=rect.half_wid, cells=rect.cells, z_lo=z_lo, z_hi=z_hi, valid=valid,
+                           floor_a=fa, floor_b=fb, visited=visited, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
                            entrance=topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s])),
                            climb_map=topo.climb_map & ~refit)
 
@@ -630,7 +698,8 @@ class FloorStairTopology:
         strip = (jnp.abs(across) <= old.half_wid + c.match_margin) & (along >= -old.half_len)
         new = stair_obs & strip
         climb = topo.climb_map | new
-        climb_z = jnp.where(new & jnp.isfinite(stair_z), stair_z, topo.climb_z)
+        first = lambda z_old: jnp.isfinite(stair_z) & ~jnp.isfinite(z_old)   # a cell's first height seen
+        climb_z = jnp.where(new & first(topo.climb_z), stair_z, topo.climb_z)
         f = jnp.maximum(topo.floor, 0)
         seen = climb | (topo.stair_map[f] & inside_rectangle(rc, old, c.match_margin))
         fit = fit_rectangle(seen, jnp.where(climb, climb_z, topo.stair_z[f]), c.min_rise)
@@ -648,7 +717,7 @@ class FloorStairTopology:
                             edge_rects(topo), refit)
         return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                        half_wid=rect.half_wid, cells=rect.cells, climb_seen=topo.climb_seen | stair_obs,
-                       climb_seen_z=jnp.where(stair_obs & jnp.isfinite(stair_z), stair_z, topo.climb_seen_z))
+                       climb_seen_z=jnp.where(stair_obs & first(topo.climb_seen_z), stair_z, topo.climb_seen_z))
 
     def _transition(self, topo, rc, coverage):
         """Algorithm 2 (Cond 1-4) with f_done, g_all_visited and e_on_stair, plus the failed-attempt
@@ -695,7 +764,8 @@ class FloorStairTopology:
         side = entrance_side(rc, topo.centre[k], topo.axis[k])
         return replace(
             topo, state=state, target=k_star, climb_map=topo.climb_map & ~cond2,
-            climb_seen=topo.climb_seen & ~cond2,
+            climb_seen=topo.climb_seen & ~cond2, climb_z=jnp.where(cond2, jnp.nan, topo.climb_z),
+            climb_seen_z=jnp.where(cond2, jnp.nan, topo.climb_seen_z),
             stair=jnp.where(cond2, k_star, jnp.where(cond3, -1, topo.stair)),
             entrance=topo.entrance.at[k].set(jnp.where(cond2, side, topo.entrance[k])),
             arriving=jnp.where(cond3, topo.stair, jnp.where(fail_climb, -1, topo.arriving)),

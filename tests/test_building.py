@@ -398,6 +398,27 @@ def turning_stair_mesh(kind):
     return trimesh.util.concatenate(parts)
 
 
+def stacked_stair_mesh(n=3):
+    """``n`` floors 3 m apart joined by U stairs stacked in one stairwell (each as
+    ``turning_stair_mesh("U")``, 3 m above the one below; the slabs have a hole over the well)."""
+    box = lambda lo, hi: trimesh.creation.box(np.subtract(hi, lo), trimesh.transformations.translation_matrix(
+        np.add(lo, hi) / 2))
+    r, d = 3.0 / 18, 0.28
+    x1 = 2 + 8 * d
+    parts = [box((0, 0, -0.2), (10, 10, 0))]
+    for z in 3.0 * np.arange(n - 1):
+        parts += [box((2 + k * d, 3, z), (2 + (k + 1) * d, 4, z + (k + 1) * r)) for k in range(8)]
+        parts += [box((x1, 3, z), (x1 + 1.2, 5, z + 9 * r))]
+        parts += [box((x1 - (k + 1) * d, 4, z), (x1 - k * d, 5, z + (k + 10) * r)) for k in range(8)]
+    for z in 3.0 * np.arange(1, n):
+        parts += [box((0, 0, z - 0.2), (10, 3, z)), box((0, 5, z - 0.2), (10, 10, z)),
+                  box((0, 3, z - 0.2), (2, 5, z)), box((x1 + 1.2, 3, z - 0.2), (10, 5, z))]
+    for z in 3.0 * np.arange(n):
+        parts += [box((0, 0, z), (10, 0.1, z + 2.8)), box((0, 9.9, z), (10, 10, z + 2.8)),
+                  box((0, 0, z), (0.1, 10, z + 2.8)), box((9.9, 0, z), (10, 10, z + 2.8))]
+    return trimesh.util.concatenate(parts)
+
+
 def walk(b, points, floor=0, n=400):
     """(z, floor) at ``n`` points along the polyline ``points`` (x, y), stepping the pose."""
     pts = np.asarray(points, float)
@@ -405,8 +426,10 @@ def walk(b, points, floor=0, n=400):
     s = np.linspace(0, seg.sum(), n)
     xy = np.stack([np.interp(s, np.concatenate([[0], np.cumsum(seg)]), pts[:, k]) for k in (0, 1)], 1)
     step, floor, out = jax.jit(step_pose), jnp.int32(floor), []
+    z = b.floor_z[floor]
     for x, y in xy:
-        pose, floor = step(b, floor, jnp.float32(x), jnp.float32(y), jnp.float32(0.0))
+        pose, floor = step(b, floor, jnp.float32(x), jnp.float32(y), jnp.float32(0.0), jnp.float32(z))
+        z = pose[2]
         out.append((float(pose[2]), int(floor)))
     return np.array(out)
 
@@ -450,6 +473,30 @@ def test_mesh_import_of_a_turning_stair(kind, tmp_path):
     np.testing.assert_allclose(got.stair_z, b.stair_z, atol=0.02)
     np.testing.assert_allclose(got.stair_centre, b.stair_centre, atol=0.06)
     np.testing.assert_array_equal(got.stair_steps, b.stair_steps)
+
+
+def test_stairs_stacked_in_one_stairwell(tmp_path):
+    """Three floors joined by two U stairs stacked in plan: on floor 1 both ends there are open
+    (the foot of the stair up beside the top of the stair arrived by), the agent walking up both
+    stays on the flight it walks (z continuous from 0 to 6 m, floors 0, 1, 2; not dropped onto the
+    flight below where they overlap), and floor 1's stair heights are those nearest its height
+    (the stair up where it starts, the stair down where it arrives)."""
+    stacked_stair_mesh().export(tmp_path / "stacked.ply")
+    b = load_building_mesh(tmp_path / "stacked.ply", up="z")
+    np.testing.assert_array_equal(b.stair_floors, [[0, 1]] * 3 + [[1, 2]] * 3)
+    cell = lambda x, y: tuple(world_to_cell(b, np.array([x, y])))
+    blocked = lambda f, x, y: bool(b.cells[f][cell(x, y)] & BLOCKED)
+    assert not blocked(1, 1.92, 3.5) and not blocked(1, 1.64, 4.55)        # both ends open on floor 1
+    assert not blocked(0, 1.92, 3.5) and blocked(0, 1.64, 4.55)            # floor 0: the foot only
+    assert blocked(2, 1.92, 3.5) and not blocked(2, 1.64, 4.55)            # floor 2: the top only
+    x1 = 2 + 8 * 0.28
+    u = [(1.5, 3.45), (x1 + 0.6, 3.45), (x1 + 0.6, 4.55), (1.5, 4.55)]
+    zf = walk(b, u + u, n=800)
+    assert zf[0, 0] == pytest.approx(0.0) and zf[-1, 0] == pytest.approx(6.0, abs=1e-4)
+    assert np.all(np.abs(np.diff(zf[:, 0])) < 0.2) and np.all(np.diff(zf[:, 1]) >= 0)
+    assert list(np.unique(zf[:, 1])) == [0, 1, 2]
+    h = lambda f, x, y: float(b.stair_height[f][cell(x, y)])
+    assert 3.0 < h(1, 2.2, 3.5) < 3.3 and 2.5 < h(1, 2.2, 4.5) < 3.0
 
 
 @pytest.mark.parametrize("kind", ["straight", "U"])

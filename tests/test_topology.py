@@ -205,14 +205,14 @@ class Script:
         self.n = 0
         self.states = []
 
-    def frame(self, row, col, z=0.0, cov=-1.0, stair=None, gain=True, times=1):
+    def frame(self, row, col, z=0.0, cov=-1.0, stair=None, gain=True, times=1, stair_z=None):
         for _ in range(times):
             b = np.zeros(M * M, np.uint8)
             if gain:
                 self.n += 1
                 b[:self.n] = EXPLORED
             s = np.zeros((M, M), bool) if stair is None else stair
-            self.topo = UPDATE(self.topo, jnp.array([row, col, z, 0.0]), b.reshape(M, M), s, cov)
+            self.topo = UPDATE(self.topo, jnp.array([row, col, z, 0.0]), b.reshape(M, M), s, cov, stair_z)
             self.states.append(int(self.topo.state))
         return self
 
@@ -540,6 +540,59 @@ def test_routes_back_through_a_traversed_stair():
     t = s.topo
     assert int(t.floor) == 0 and int(t.floor_a[a]) == 0 and int(t.floor_b[a]) == 1
     assert s.states[-1] == GTS and int(t.target) == b             # and on to the open stair
+
+
+@pytest.mark.parametrize("rise", [0.0, 3.0])
+def test_stair_seen_from_both_floors_is_one_edge(rise):
+    """A second stair B is seen from floor 0 (heights 0 to 3 m) and, after climbing A, from floor 1.
+    There its heights 0 to 3 m join the two floors: it is B's edge seen from its other end (resolved,
+    nothing left to climb). Heights 3 to 6 m at the same place are another stair above B, stacked in
+    its stairwell: a new edge."""
+    other = np.zeros((M, M), bool)
+    other[5:20, 50:54] = True
+    z = np.where(other, 3.0 * (np.arange(M)[:, None] - 5) / 14, np.nan).astype(np.float32)
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR | other, stair_z=z).frame(15, 15, cov=0.99)
+    b = edge_at(s.topo, (12.5, 52))
+    assert int(s.topo.target) == edge_at(s.topo, (32, 28))       # the nearer stair, A, first
+    np.testing.assert_allclose([s.topo.z_lo[b], s.topo.z_hi[b]], [0, 3], atol=1e-5)
+    s.frame(32, 19.5, gain=False)
+    climb(s)
+    s.frame(32, 41, z=3.0, cov=0.5, stair=other, stair_z=z + rise, times=2)
+    t = s.topo
+    assert int(t.floor) == 1
+    if rise == 0:
+        assert int(t.valid.sum()) == 2 and bool(t.visited[b]) and int(t.floor_b[b]) == 1
+        s.frame(32, 41, z=3.0, cov=0.99)
+        assert s.states[-1] == AE                                 # not down B and up again
+    else:
+        assert int(t.valid.sum()) == 3 and not bool(t.visited[b]) and int(t.floor_b[b]) == -1
+        up = int(np.flatnonzero(np.asarray(t.floor_a) == 1)[0])
+        assert int(t.floor_b[up]) == -1 and float(t.z_lo[up]) > 2.9
+        s.frame(32, 41, z=3.0, cov=0.99)
+        assert s.states[-1] == GTS
+
+
+def test_stairs_stacked_in_one_stairwell_are_two_edges():
+    """A stair 1 -> 2 stacked on the stair 0 -> 1 (the same footprint, 3 m higher). From floor 1
+    the cells nearest its height show the upper stair rising over the first half and the lower
+    one falling over the second: one component in plan, split by heights into the stair arrived
+    by (going down: the traversed edge) and a new edge going up, which is climbed next."""
+    col = np.arange(M)[None, :] + 0.5
+    ramp = np.clip((col - 20) / 16, 0, 1) * 3.0 * np.ones((M, 1))
+    z0 = np.where(STAIR, ramp, np.nan).astype(np.float32)
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR, stair_z=z0).frame(15, 15, cov=0.99)
+    s.frame(32, 19.5, gain=False)
+    climb(s)
+    lower, upper = z0, z0 + 3.0
+    z1 = np.where(np.abs(upper - 3) < np.abs(lower - 3), upper, lower).astype(np.float32)
+    s.frame(32, 41, z=3.0, cov=0.5, stair=STAIR, stair_z=z1, times=2)
+    t = s.topo
+    assert int(t.floor) == 1 and int(t.valid.sum()) == 2
+    up = int(np.flatnonzero(np.asarray(t.valid) & (np.asarray(t.floor_a) == 1))[0])
+    assert int(t.floor_b[up]) == -1 and float(t.z_lo[up]) >= 2.9 and float(t.z_hi[up]) > 4
+    assert float(t.centre[up][1]) < 28                             # the half that rises
+    s.frame(32, 41, z=3.0, cov=0.99)
+    assert s.states[-1] == GTS and int(s.topo.target) == up
 
 
 def test_floor_without_stair():
