@@ -25,7 +25,8 @@ How a stair shows in the 2D floor maps (both floors it joins):
     0.8 m wide, or there is none. No free cell touches OUTSIDE (a wall stays between).
 The agent's floor index switches where the ground is halfway up (``step_pose``): a straight
 stair's midpoint, a turning stair's middle landing; there the map it plans on changes from the
-lower floor's (exit end closed) to the upper floor's (exit end open).
+lower floor's (exit end closed) to the upper floor's (exit end open). Where pieces overlap in plan
+(stairs stacked in one stairwell) the agent is on the one whose ground is nearest its height.
 
 Generation is numpy (not in the training loop): floors come from ``envs.procedural``, each
 shifted so the building outlines share a centre; a stair's footprint (stair, ring, landings and

@@ -82,8 +82,8 @@ class TopologyConfig:
                                     # the lowest, going down) give the climb's direction there
     landing_look: float = 10.0      # OnStair: within this of the highest cells seen, short of a floor
                                     # (a landing), the agent turns to look for the next flight
-    down_m: float = 0.1             # stair cells this far below the floor go down from it: a stair
-                                    # of their own (stacked under the one going up in a stairwell)
+    down_m: float = 0.1             # stair cells this far below / above the floor go down / up from
+                                    # it: a region with both is two stairs (stacked in a stairwell)
 
     @property
     def min_rise(self):
@@ -287,13 +287,14 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     return jnp.where(floor_reached, far + out * u, jnp.where(near, left, far)), ok, way
 
 
-def stair_components(stair_map, K, min_cells, join=0, below=None):
+def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
     """bool [K, h, w]: the components of a stair map with at least ``min_cells`` cells, 8-connected
     once the map is grown by ``join`` cells (so gaps up to 2 x join cells are bridged); the first K
-    in raster order of the grown component's first cell (empty: none). With ``below`` (bool [h, w]:
-    the cells of a stair going down from the floor) [2K, h, w]: each component's cells not below,
-    then those below, each kept if it has ``min_cells`` (stairs stacked in one stairwell: the one
-    going up from the floor and the one coming up to it are one component in plan)."""
+    in raster order of the grown component's first cell (empty: none). With ``below`` and
+    ``above`` (bool [h, w]: cells lower / higher than the floor) [2K, h, w]: a component with
+    cells both below and above is split into those not below, then those below (stairs stacked in
+    one stairwell: the one going up from the floor and the one coming up to it are one component
+    in plan); each part kept if it has ``min_cells``."""
     grown = stair_map if join == 0 else jax.lax.reduce_window(
         stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
     lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
@@ -302,7 +303,8 @@ def stair_components(stair_map, K, min_cells, join=0, below=None):
     comps = lab[None] == rep[:, None, None]
     if below is None:
         return comps
-    parts = jnp.concatenate([comps & ~below, comps & below])
+    both = (jnp.any(comps & below, (-2, -1)) & jnp.any(comps & above, (-2, -1)))[:, None, None]
+    parts = jnp.concatenate([comps & ~(below & both), comps & below & both])
     return parts & (jnp.sum(parts, (-2, -1)) >= max(min_cells, 1))[:, None, None]
 
 
@@ -619,11 +621,12 @@ class FloorStairTopology:
 
         def grow(topo):
             zf = topo.z[f]
-            down = lambda hi: hi < zf - c.down_m                    # False where unknown (NaN)
+            z = topo.stair_z[f]                                     # NaN: unknown
             comps = stair_components(topo.stair_map[f], c.S, c.min_stair_cells, c.join_cells,
-                                     down(topo.stair_z[f]))
-            inst = fit_rectangle(comps, topo.stair_z[f], c.min_rise)
-            lo, hi = height_range(comps, topo.stair_z[f])
+                                     z < zf - c.down_m, z > zf + c.down_m)
+            down = lambda lo, hi: (lo + hi) / 2 < zf                # False where unknown
+            inst = fit_rectangle(comps, z, c.min_rise)
+            lo, hi = height_range(comps, z)
             floor_z = jnp.where(topo.seen, topo.z, jnp.nan)
 
             def body(k, e):
@@ -634,9 +637,10 @@ class FloorStairTopology:
                 # a part going down is not the stair going up from here, nor one coming up here
                 # from below the other way round (where heights are known)
                 z_a = topo.z[jnp.maximum(fa, 0)]
-                same = valid & (fa == f) & near & (jnp.isnan(hi[k]) | jnp.isnan(z_hi) | (down(hi[k]) == down(z_hi)))
+                same = valid & (fa == f) & near \
+                    & (jnp.isnan(hi[k]) | jnp.isnan(z_hi) | (down(lo[k], hi[k]) == down(z_lo, z_hi)))
                 cross = valid & (fb == f) & inside_rectangle(r.centre, rect, 0.0) \
-                    & (jnp.isnan(hi[k]) | (down(hi[k]) == (z_a < zf)))
+                    & (jnp.isnan(hi[k]) | (down(lo[k], hi[k]) == (z_a < zf)))
                 # seen from its other floor before it is climbed: the heights of both views lie
                 # between the two floors (stacked stairs in one stairwell differ there)
                 twin = valid & (fa != f) & ((fb < 0) | (fb == f)) & near \
@@ -741,9 +745,19 @@ class FloorStairTopology:
         tl = window_at(rc, n, c.M)                                      # on a stair cell seen from on it
         near = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1) <= c.on_stair_margin ** 2
         on_seen = jnp.any(jax.lax.dynamic_slice(topo.climb_seen, tl, (n, n)) & near)
+        # GoingToStair steps on at an end at the floor's height: not where every stair cell near
+        # the agent lies higher or lower (a walled landing, the side of a flight, that a rectangle
+        # fitted to a part seen reaches past)
+        m = math.ceil(c.on_stair_margin) + 2
+        tl_end = window_at(rc, 2 * m + 1, c.M)
+        cut = lambda a: jax.lax.dynamic_slice(a, tl_end, (2 * m + 1,) * 2)
+        close = cut(topo.stair_map[f]) & \
+            (jnp.sum((cell_centres(2 * m + 1, 2 * m + 1, tl_end) - rc) ** 2, -1) <= m ** 2)
+        off_floor = jnp.abs(cut(topo.stair_z[f]) - topo.z[f]) > c.floor_tol_m     # False where unknown
+        at_end = ~jnp.any(close) | jnp.any(close & ~off_floor)
         e_on_stair = jnp.where(on, (topo.stair >= 0) & (on_seen | on_climbed_stair(
                                    rc, at(topo.stair), topo.entrance[climbed], c.on_stair_margin, c.match_margin)),
-                               (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin))
+                               (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin) & at_end)
         cond1 = exploring & f_done & ~all_visited
         cond4 = exploring & f_done & all_visited
         cond2 = going & e_on_stair

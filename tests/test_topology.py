@@ -595,6 +595,34 @@ def test_stairs_stacked_in_one_stairwell_are_two_edges():
     assert s.states[-1] == GTS and int(s.topo.target) == up
 
 
+def test_a_stair_down_with_a_flush_top_is_one_stair():
+    """From floor 1 the stair arrived by shows its heights, its top steps flush with the floor: a
+    region with no cell above the floor is not split (its top is no stair of its own going up)."""
+    col = np.arange(M)[None, :] + 0.5
+    z0 = np.where(STAIR, np.clip((col - 20) / 16, 0, 1) * 3.0 * np.ones((M, 1)), np.nan).astype(np.float32)
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR, stair_z=z0).frame(15, 15, cov=0.99)
+    s.frame(32, 19.5, gain=False)
+    climb(s)
+    z1 = z0.copy()
+    z1[:, 33:36] = np.where(STAIR[:, 33:36], 3.0, np.nan)           # 12 cells at the floor's height
+    s.frame(32, 41, z=3.0, cov=0.5, stair=STAIR, stair_z=z1, times=2).frame(32, 41, z=3.0, cov=0.99)
+    assert int(s.topo.valid.sum()) == 1 and s.states[-1] == AE
+
+
+def test_a_stair_is_stepped_on_at_its_floors_end():
+    """GoingToStair enters OnStair within the stair's rectangle only where the stair cells near the
+    agent include one at the floor's height: at the foot, not beside the walled top end (whose
+    cells are 2.7 m up), where a rectangle fitted to a part seen may reach."""
+    col = np.arange(M)[None, :] + 0.5
+    z0 = np.where(STAIR, np.clip((col - 20) / 16, 0, 1) * 3.0 * np.ones((M, 1)), np.nan).astype(np.float32)
+    s = Script().frame(15, 15, cov=0.5, stair=STAIR, stair_z=z0).frame(15, 15, cov=0.99)
+    assert s.states[-1] == GTS
+    s.frame(32, 36.5, gain=False)                                 # in the rectangle's margin, at the top
+    assert s.states[-1] == GTS
+    s.frame(32, 19.5, gain=False)                                 # the foot
+    assert s.states[-1] == OS and float(s.topo.entrance[0]) == -1
+
+
 def test_floor_without_stair():
     s = Script().frame(10, 10, cov=0.5, times=3).frame(10, 10, cov=0.96)
     assert s.states == [EF, EF, EF, AE] and int(s.topo.valid.sum()) == 0
