@@ -528,7 +528,9 @@ def test_routes_back_through_a_traversed_stair():
     assert int(s.topo.target) == a                                # the nearer one first
     s.frame(32, 19.5, gain=False)
     climb(s)                                                      # up to floor 1
-    s.frame(32, 41, z=3.0, cov=0.99)                              # floor 1 done, b still open below
+    top = np.zeros((M, M), bool)
+    top[30:34, 28:36] = True                                      # the stair's top, seen from floor 1
+    s.frame(32, 41, z=3.0, cov=0.99, stair=top)                   # floor 1 done, b still open below
     t = s.topo
     assert s.states[-1] == GTS and int(t.target) == a and int(t.floor) == 1  # back through a
     s.frame(32, 36.5, z=3.0, gain=False)
