@@ -745,16 +745,16 @@ class FloorStairTopology:
         tl = window_at(rc, n, c.M)                                      # on a stair cell seen from on it
         near = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1) <= c.on_stair_margin ** 2
         on_seen = jnp.any(jax.lax.dynamic_slice(topo.climb_seen, tl, (n, n)) & near)
-        # GoingToStair steps on at an end at the floor's height: a stair cell near the agent at
-        # that height (or of unknown height), not where a rectangle fitted to a part seen reaches
-        # past the stair or beside a walled landing
+        # GoingToStair steps on at an end at the floor's height: not where every stair cell near
+        # the agent lies higher or lower (a walled landing, the side of a flight, that a rectangle
+        # fitted to a part seen reaches past)
         m = math.ceil(c.on_stair_margin) + 2
         tl_end = window_at(rc, 2 * m + 1, c.M)
         cut = lambda a: jax.lax.dynamic_slice(a, tl_end, (2 * m + 1,) * 2)
         close = cut(topo.stair_map[f]) & \
             (jnp.sum((cell_centres(2 * m + 1, 2 * m + 1, tl_end) - rc) ** 2, -1) <= m ** 2)
         off_floor = jnp.abs(cut(topo.stair_z[f]) - topo.z[f]) > c.floor_tol_m     # False where unknown
-        at_end = jnp.any(close & ~off_floor)
+        at_end = ~jnp.any(close) | jnp.any(close & ~off_floor)
         e_on_stair = jnp.where(on, (topo.stair >= 0) & (on_seen | on_climbed_stair(
                                    rc, at(topo.stair), topo.entrance[climbed], c.on_stair_margin, c.match_margin)),
                                (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin) & at_end)
