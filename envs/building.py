@@ -128,8 +128,8 @@ def stair_mask(b, s):
 
 
 def stair_walls(pieces, lower, origin, resolution, M):
-    """(stair, wall, opening) bool [M, M] of one stair on one of its floors; ``pieces`` its dicts (x, y,
-    axis, length, width) in climbing order: one for a straight stair, flights and landings for a
+    """(stair, wall, opening) bool [M, M] of one stair on one of its floors; ``pieces`` its dicts
+    (x, y, axis, length, width) in climbing order: one for a straight stair, flights and landings for a
     turning one. ``stair`` is their footprint (gaps of a few cells between consecutive pieces
     closed); a RING-cell railing walls it but at the end at this floor's height (the first
     piece's entrance on the lower floor, the last one's exit on the upper), and a divider stands

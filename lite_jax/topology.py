@@ -21,8 +21,8 @@ attempt and after ``max_fails`` is unreachable; a floor with nothing left but tr
 routes through them to the nearest floor with work left; a stair seen from both its floors
 before it is climbed is one edge, resolved, where the heights seen join the two floors; stair
 cells below the floor are a stair apart from those above it (stairs stacked in one stairwell);
-GoingToStair with no stair to go to is AllExplored; GoingToStair holds its k* unless another stair is ``stair_hysteresis`` nearer; in
-OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
+GoingToStair with no stair to go to is AllExplored; GoingToStair holds its k* unless another
+stair is ``stair_hysteresis`` nearer; in OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
 seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it
 (the agent stays OnStair within match_margin past the refitted entrance end);
 stair cells close together are one stair and, where the stair's heights are known (a depth
@@ -250,15 +250,20 @@ def window_at(centre, size, M):
     return jnp.clip(jnp.floor(centre).astype(jnp.int32) - size // 2, 0, M - size)
 
 
+def heights_rise(seen, z, z_from):
+    """Whether the heights ``z`` known in the cells ``seen`` lie above ``z_from`` on average."""
+    return jnp.sum(jnp.where(seen & jnp.isfinite(z), z - z_from, 0.0)) >= 0
+
+
 def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     """OnStair's goal from the heights ``z`` of the climbed stair's cells seen (``seen``; a window
     at ``top_left`` of the map), from the farthest of them along the climb: the highest going up,
     the lowest going down (``up``; None: as the heights' mean lies above or below ``z_from``, the
     floor left). Where those reach another floor's height (``floor_gap_m`` from z_from):
     ``beyond_stair`` past them along the climb's direction there (the gradient of the heights
-    within ``climb_band_m`` of them), a flight's far end. Short of it (a landing, or a flight seen only in part): those cells themselves, and once
-    the agent is within ``landing_look`` of them a point ``beyond_stair`` to its left, so it turns
-    and sees the next flight of a turning stair. Returns (goal (row, col), ok, the way out: a
+    within ``climb_band_m`` of them), a flight's far end. Short of it (a landing, or a flight seen
+    only in part): those cells themselves, and once the agent is within ``landing_look`` of them a
+    point ``beyond_stair`` to its left, so it turns and sees the next flight of a turning stair. Returns (goal (row, col), ok, the way out: a
     Rect from the far cells to the goal, as wide as they are): not ok where fewer than
     ``min_stair_cells`` heights are known, or past a far end they do not rise (the rectangle's
     goal then)."""
@@ -266,7 +271,7 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     known = seen & jnp.isfinite(z)
     n = jnp.sum(known)
     zk = jnp.where(known, z, 0.0)
-    up = jnp.sum(zk) >= z_from * n if up is None else up
+    up = heights_rise(seen, z, z_from) if up is None else up
     h = jnp.where(up, zk, -zk)                                          # grows along the climb
     e = jnp.max(jnp.where(known, h, -jnp.inf))
     g, det, _ = height_gradient(known & (h >= e - c.climb_band_m), h)
@@ -306,12 +311,6 @@ def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
     both = (jnp.any(comps & below, (-2, -1)) & jnp.any(comps & above, (-2, -1)))[:, None, None]
     parts = jnp.concatenate([comps & ~(below & both), comps & below & both])
     return parts & (jnp.sum(parts, (-2, -1)) >= max(min_cells, 1))[:, None, None]
-
-
-def stair_instances(stair_map, K, min_cells, z=None, min_rise=math.inf, join=0):
-    """``stair_components`` as rectangles (``fit_rectangle``, with the heights ``z``; ``cells`` 0:
-    none)."""
-    return fit_rectangle(stair_components(stair_map, K, min_cells, join), z, min_rise)
 
 
 def height_range(mask, z):
@@ -529,9 +528,8 @@ class FloorStairTopology:
         # up or down: to the floor it leads to, else as its heights seen from its floor
         other = jnp.where(topo.floor_a[s] == f, topo.floor_b[s], topo.floor_a[s])
         mid = (topo.z_lo[s] + topo.z_hi[s]) / 2
-        up = jnp.where(other >= 0, topo.z[jnp.maximum(other, 0)] > topo.z[f], mid >= topo.z[f])
-        mean_up = jnp.sum(jnp.where(seen & jnp.isfinite(z), z - topo.z[f], 0.0)) >= 0
-        up = jnp.where((other >= 0) | jnp.isfinite(mid), up, mean_up)
+        up = jnp.where(other >= 0, topo.z[jnp.maximum(other, 0)] > topo.z[f],
+                       jnp.where(jnp.isfinite(mid), mid >= topo.z[f], heights_rise(seen, z, topo.z[f])))
         by_height, ok, way = climb_goal(seen, z, topo.pose, topo.z[f], c, tl, up)
         line = Rect(rect.centre, rect.axis, rect.half_len + c.beyond_stair, rect.half_wid, rect.cells)
         pick = lambda a, b: jnp.where(ok, a, b)
@@ -741,18 +739,17 @@ class FloorStairTopology:
         rects = edge_rects(topo)
         at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
         climbed = jnp.maximum(topo.stair, 0)
-        n = min(c.M, 2 * math.ceil(c.on_stair_margin) + 2)           # a turning stair's next flight:
-        tl = window_at(rc, n, c.M)                                      # on a stair cell seen from on it
-        near = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1) <= c.on_stair_margin ** 2
-        on_seen = jnp.any(jax.lax.dynamic_slice(topo.climb_seen, tl, (n, n)) & near)
+        m = math.ceil(c.on_stair_margin) + 2                          # cells round the agent
+        n = min(c.M, 2 * m + 1)
+        tl = window_at(rc, n, c.M)
+        cut = lambda a: jax.lax.dynamic_slice(a, tl, (n, n))
+        d2 = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1)
+        # a turning stair's next flight: on a stair cell seen from on it
+        on_seen = jnp.any(cut(topo.climb_seen) & (d2 <= c.on_stair_margin ** 2))
         # GoingToStair steps on at an end at the floor's height: not where every stair cell near
         # the agent lies higher or lower (a walled landing, the side of a flight, that a rectangle
         # fitted to a part seen reaches past)
-        m = math.ceil(c.on_stair_margin) + 2
-        tl_end = window_at(rc, 2 * m + 1, c.M)
-        cut = lambda a: jax.lax.dynamic_slice(a, tl_end, (2 * m + 1,) * 2)
-        close = cut(topo.stair_map[f]) & \
-            (jnp.sum((cell_centres(2 * m + 1, 2 * m + 1, tl_end) - rc) ** 2, -1) <= m ** 2)
+        close = cut(topo.stair_map[f]) & (d2 <= m ** 2)
         off_floor = jnp.abs(cut(topo.stair_z[f]) - topo.z[f]) > c.floor_tol_m     # False where unknown
         at_end = ~jnp.any(close) | jnp.any(close & ~off_floor)
         e_on_stair = jnp.where(on, (topo.stair >= 0) & (on_seen | on_climbed_stair(

@@ -1,7 +1,6 @@
 """The floor-stair topology (lite_jax/topology.py): kernels against numpy references, Algorithm 2's
 transitions on scripted sequences, the switcher's goals, and the cases that must not break it."""
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -145,8 +144,8 @@ def test_stair_instances_match_numpy(seed):
     m |= rng.random(m.shape) > 0.99                       # specks
     m &= (np.arange(M) % 5 < 2)[:, None] | (rng.random() < 0.5)   # treads' fronts only, or whole
     for K, join in ((CFG.S, 0), (2, 0), (CFG.S, 3)):
-        got = jax.jit(T.stair_instances, static_argnums=(1, 2, 5))(jnp.asarray(m), K, CFG.min_stair_cells,
-                                                                   None, math.inf, join)
+        got = jax.jit(lambda m, K, n, join: T.fit_rectangle(T.stair_components(m, K, n, join)),
+                      static_argnums=(1, 2, 3))(jnp.asarray(m), K, CFG.min_stair_cells, join)
         ref = stair_instances_np(m, K, CFG.min_stair_cells, join)
         if join:                                           # the strips of one stair are joined
             assert len(ref) <= len(stair_instances_np(m, CFG.S, CFG.min_stair_cells))
