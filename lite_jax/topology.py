@@ -183,59 +183,78 @@ def half_extent(var):
     return jnp.sqrt(3 * jnp.maximum(var, 0.0) + 0.25)
 
 
-def fit_rectangle(mask, z=None, min_rise=math.inf):
-    """The rectangle of stair component(s) ``mask`` bool [..., h, w]: c_k is the paper's mean of its
-    cells (cell centres at +0.5), the axes those of its 2x2 covariance. With heights ``z`` [h, w]
-    (world z, NaN unknown) rising at least ``min_rise`` (m per cell) over the cells that have
-    them, the run is along their gradient instead (a least-squares plane) and the extents are
-    the cells' spread along and across it: the top of a flight seen from above is a strip across
-    the run, longer than deep, whose long side is its width."""
-    h, w = mask.shape[-2:]
-    m = mask.astype(jnp.float32)
-    r = jnp.arange(h, dtype=jnp.float32) + 0.5
-    c = jnp.arange(w, dtype=jnp.float32) + 0.5
-    n = jnp.sum(m, (-2, -1))
-    nn = jnp.maximum(n, 1.0)
-    cr = jnp.sum(jnp.sum(m, -1) * r, -1) / nn                 # from the marginals
-    cc = jnp.sum(jnp.sum(m, -2) * c, -1) / nn
-    dr = r[:, None] - cr[..., None, None]
-    dc = c[None, :] - cc[..., None, None]
-    mom = lambda x: jnp.sum(m * x, (-2, -1)) / nn
-    a, b, d = mom(dr * dr), mom(dr * dc), mom(dc * dc)
-    rect = rectangle_from_moments(n, jnp.stack([cr, cc], -1), a, b, d)
+def part_sums(part, n, *values):
+    """float32 [n, len(values)]: each value ([h, w], or a scalar) summed over the cells of each
+    part of ``part`` (int [h, w]: the cell's part in [0, n), -1: none). A scatter of h * w cells,
+    not n masks of them."""
+    x = jnp.stack([jnp.broadcast_to(jnp.asarray(v, jnp.float32), part.shape).reshape(-1) for v in values], -1)
+    if n == 1:                                                          # a mask: a plain sum is faster
+        return jnp.sum(jnp.where(part.reshape(-1, 1) == 0, x, 0.0), 0, keepdims=True)
+    return jax.ops.segment_sum(x, jnp.where(part >= 0, part, n).reshape(-1), n + 1)[:n]
+
+
+def at_parts(part, v):
+    """A per-part value ``v`` [n] at each cell of ``part`` (0 off the parts)."""
+    return jnp.where(part >= 0, v[jnp.maximum(part, 0)], 0.0)
+
+
+def fit_parts(part, n, z=None, min_rise=math.inf):
+    """Rect [n]: the rectangle of each stair part of ``part`` (int [h, w]: the cell's part in
+    [0, n), -1: none; an empty part has 0 cells): c_k is the paper's mean of its cells (cell
+    centres at +0.5), the axes those of its 2x2 covariance. With heights ``z`` [h, w] (world z,
+    NaN unknown) rising at least ``min_rise`` (m per cell) over the cells that have them, the run
+    is along their gradient instead (a least-squares plane) and the extents are the cells' spread
+    along and across it: the top of a flight seen from above is a strip across the run, longer
+    than deep, whose long side is its width."""
+    rc = cell_centres(*part.shape)
+    r, c = rc[..., 0], rc[..., 1]
+    s = part_sums(part, n, 1.0, r, c)
+    cnt = s[:, 0]
+    nn = jnp.maximum(cnt, 1.0)
+    cr, cc = s[:, 1] / nn, s[:, 2] / nn
+    dr, dc = r - at_parts(part, cr), c - at_parts(part, cc)
+    a, b, d = (part_sums(part, n, dr * dr, dr * dc, dc * dc) / nn[:, None]).T
+    rect = rectangle_from_moments(cnt, jnp.stack([cr, cc], -1), a, b, d)
     if z is None:
         return rect
-    g, det, _ = height_gradient(mask & jnp.isfinite(z), z)
+    g, det = height_gradient(part, n, z)
     rise = jnp.sqrt(jnp.sum(g * g, -1))
     use = (det > 1e-3) & (rise >= min_rise)
-    u = g / jnp.maximum(rise, 1e-9)[..., None]
+    u = g / jnp.maximum(rise, 1e-9)[:, None]
     var = lambda ur, uc: ur * ur * a + 2 * ur * uc * b + uc * uc * d
-    along = Rect(rect.centre, u, half_extent(var(u[..., 0], u[..., 1])),
-                 half_extent(var(-u[..., 1], u[..., 0])), rect.cells)
-    pick = lambda x, y: jnp.where(use[..., None] if x.ndim > use.ndim else use, x, y)
+    along = Rect(rect.centre, u, half_extent(var(u[:, 0], u[:, 1])),
+                 half_extent(var(-u[:, 1], u[:, 0])), rect.cells)
+    pick = lambda x, y: jnp.where(use[:, None] if x.ndim > 1 else use, x, y)
     return jax.tree.map(pick, along, rect)
 
 
-def height_gradient(known, z):
-    """(dz / d(row, col) [..., 2] of the least-squares plane through the heights ``z`` [h, w] of
-    the cells ``known`` bool [..., h, w] (cell centres at +0.5; 0 where they lie on a line), the
-    determinant of their 2x2 covariance, their centroid [..., 2])."""
-    h, w = known.shape[-2:]
-    r = jnp.arange(h, dtype=jnp.float32)[:, None] + 0.5
-    c = jnp.arange(w, dtype=jnp.float32)[None, :] + 0.5
-    k = known.astype(jnp.float32)
-    nk = jnp.maximum(jnp.sum(k, (-2, -1)), 1.0)
-    zk = jnp.where(known, z, 0.0)
-    kmom = lambda x: jnp.sum(k * x, (-2, -1)) / nk
-    kr, kc, kz = kmom(r), kmom(c), kmom(zk)
-    er, ec = r - kr[..., None, None], c - kc[..., None, None]
-    ez = zk - kz[..., None, None]
-    ka, kb, kd = kmom(er * er), kmom(er * ec), kmom(ec * ec)
-    sr, sc = kmom(er * ez), kmom(ec * ez)
+def fit_rectangle(mask, z=None, min_rise=math.inf):
+    """The rectangle (``fit_parts``) of the stair cells ``mask`` bool [h, w]."""
+    return jax.tree.map(lambda a: a[0], fit_parts(jnp.where(mask, 0, -1), 1, z, min_rise))
+
+
+def height_gradient(part, n, z):
+    """Of each part of ``part`` (as ``fit_parts``) [n]: dz / d(row, col) [n, 2] of the
+    least-squares plane through the heights ``z`` [h, w] known in its cells (cell centres at +0.5;
+    0 where they lie on a line) and the determinant of their 2x2 covariance [n]."""
+    rc = cell_centres(*part.shape)
+    r, c = rc[..., 0], rc[..., 1]
+    known = jnp.where((part >= 0) & jnp.isfinite(z), part, -1)
+    zk = jnp.where(known >= 0, z, 0.0)
+    s = part_sums(known, n, 1.0, r, c, zk)
+    nk = jnp.maximum(s[:, 0], 1.0)
+    kr, kc, kz = s[:, 1] / nk, s[:, 2] / nk, s[:, 3] / nk
+    er, ec, ez = r - at_parts(known, kr), c - at_parts(known, kc), zk - at_parts(known, kz)
+    ka, kb, kd, sr, sc = (part_sums(known, n, er * er, er * ec, ec * ec, er * ez, ec * ez) / nk[:, None]).T
     det = ka * kd - kb * kb
     safe = jnp.where(det > 1e-3, det, 1.0)
-    g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[..., None]
-    return jnp.where((det > 1e-3)[..., None], g, 0.0), det, jnp.stack([kr, kc], -1)
+    g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[:, None]
+    return jnp.where((det > 1e-3)[:, None], g, 0.0), det
+
+
+def one_hot(i, n):
+    """bool [n]: True at index ``i``."""
+    return jnp.arange(n) == i
 
 
 def cell_centres(h, w=None, top_left=(0, 0)):
@@ -274,7 +293,7 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     up = heights_rise(seen, z, z_from) if up is None else up
     h = jnp.where(up, zk, -zk)                                          # grows along the climb
     e = jnp.max(jnp.where(known, h, -jnp.inf))
-    g, det, _ = height_gradient(known & (h >= e - c.climb_band_m), h)
+    g, det = (a[0] for a in height_gradient(jnp.where(known & (h >= e - c.climb_band_m), 0, -1), 1, h))
     top = known & (h >= e - 0.1)
     centres = cell_centres(*known.shape)
     far = jnp.sum(jnp.where(top[..., None], centres, 0.0), (0, 1)) / jnp.maximum(jnp.sum(top), 1)
@@ -293,32 +312,36 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
 
 
 def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
-    """bool [K, h, w]: the components of a stair map with at least ``min_cells`` cells, 8-connected
-    once the map is grown by ``join`` cells (so gaps up to 2 x join cells are bridged); the first K
-    in raster order of the grown component's first cell (empty: none). With ``below`` and
-    ``above`` (bool [h, w]: cells lower / higher than the floor) [2K, h, w]: a component with
-    cells both below and above is split into those not below, then those below (stairs stacked in
-    one stairwell: the one going up from the floor and the one coming up to it are one component
-    in plan); each part kept if it has ``min_cells``."""
+    """int32 [h, w]: each stair cell's component in [0, K) (-1: none) of the components of a stair
+    map with at least ``min_cells`` cells, 8-connected once the map is grown by ``join`` cells (so
+    gaps up to 2 x join cells are bridged); the first K in raster order of the grown component's
+    first cell. With ``below`` and ``above`` (bool [h, w]: cells lower / higher than the floor)
+    its part in [0, 2K): a component with cells both below and above is split into those not
+    below (k), then those below (K + k) (stairs stacked in one stairwell: the one going up from
+    the floor and the one coming up to it are one component in plan); each part kept if it has
+    ``min_cells``."""
     grown = stair_map if join == 0 else jax.lax.reduce_window(
         stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
     lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
-    n = lab.size
-    rep = jnp.nonzero(frontier.cluster_sizes(lab) >= max(min_cells, 1), size=K, fill_value=n)[0]
-    comps = lab[None] == rep[:, None, None]
+    big = frontier.cluster_sizes(lab) >= max(min_cells, 1)              # at the label's flat index
+    order = jnp.cumsum(big) - 1
+    at = jnp.maximum(lab, 0)
+    part = jnp.where((lab >= 0) & big[at] & (order[at] < K), order[at], -1).astype(jnp.int32)
     if below is None:
-        return comps
-    both = (jnp.any(comps & below, (-2, -1)) & jnp.any(comps & above, (-2, -1)))[:, None, None]
-    parts = jnp.concatenate([comps & ~(below & both), comps & below & both])
-    return parts & (jnp.sum(parts, (-2, -1)) >= max(min_cells, 1))[:, None, None]
+        return part
+    n_below, n_above = part_sums(part, K, below, above).T
+    both = at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0
+    part = jnp.where(both & below, part + K, part)
+    size = part_sums(part, 2 * K, 1.0)[:, 0]
+    return jnp.where(at_parts(part, size) >= max(min_cells, 1), part, -1)
 
 
-def height_range(mask, z):
-    """(lowest, highest) of the heights ``z`` [h, w] known in the cells ``mask`` [..., h, w]
-    (NaN where none is known)."""
-    known = mask & jnp.isfinite(z)
-    lo = jnp.min(jnp.where(known, z, jnp.inf), (-2, -1))
-    hi = jnp.max(jnp.where(known, z, -jnp.inf), (-2, -1))
+def height_range(part, n, z):
+    """(lowest, highest) [n] of the heights ``z`` [h, w] known in each part of ``part`` (as
+    ``fit_parts``; NaN where none is known)."""
+    seg = jnp.where((part >= 0) & jnp.isfinite(z), part, n).reshape(-1)
+    lo = jax.ops.segment_min(z.reshape(-1), seg, n + 1)[:n]
+    hi = jax.ops.segment_max(z.reshape(-1), seg, n + 1)[:n]
     return jnp.where(jnp.isfinite(lo), lo, jnp.nan), jnp.where(jnp.isfinite(hi), hi, jnp.nan)
 
 
@@ -620,15 +643,16 @@ class FloorStairTopology:
         def grow(topo):
             zf = topo.z[f]
             z = topo.stair_z[f]                                     # NaN: unknown
-            comps = stair_components(topo.stair_map[f], c.S, c.min_stair_cells, c.join_cells,
+            parts = stair_components(topo.stair_map[f], c.S, c.min_stair_cells, c.join_cells,
                                      z < zf - c.down_m, z > zf + c.down_m)
             down = lambda lo, hi: (lo + hi) / 2 < zf                # False where unknown
-            inst = fit_rectangle(comps, z, c.min_rise)
-            lo, hi = height_range(comps, z)
+            inst = fit_parts(parts, 2 * c.S, z, c.min_rise)
+            lo, hi = height_range(parts, 2 * c.S, z)
             floor_z = jnp.where(topo.seen, topo.z, jnp.nan)
 
-            def body(k, e):
+            def body(j, e):   # one-hot selects, not scatters (i, m differ per building under vmap)
                 rect, z_lo, z_hi, valid, fa, fb, visited, overflow = e
+                k = order[j]
                 r = jax.tree.map(lambda a: a[k], inst)
                 ok = r.cells >= c.min_stair_cells
                 near = inside_rectangle(r.centre, rect, c.match_margin) | inside_rectangle(rect.centre, r, c.match_margin)
@@ -643,24 +667,24 @@ class FloorStairTopology:
                 # between the two floors (stacked stairs in one stairwell differ there)
                 twin = valid & (fa != f) & ((fb < 0) | (fb == f)) & near \
                     & joins_floors(z_lo, z_hi, z_a, zf, floor_z, c) & joins_floors(lo[k], hi[k], zf, z_a, floor_z, c)
-                m = jnp.where(jnp.any(same), jnp.argmax(same), jnp.argmax(cross | twin))
+                m = one_hot(jnp.where(jnp.any(same), jnp.argmax(same), jnp.argmax(cross | twin)), c.S)
                 match = jnp.any(same | cross | twin)
-                refit = ok & match & (fa[m] == f) & (r.cells > rect.cells[m])
-                both = ok & match & twin[m] & (fb[m] < 0)              # its other end: resolved
+                refit = ok & match & jnp.any(m & (fa == f) & (r.cells > rect.cells))
+                both = ok & match & jnp.any(m & twin & (fb < 0))              # its other end: resolved
                 free = ~valid
                 add = ok & ~match & jnp.any(free)
-                i = jnp.where(add, jnp.argmax(free), m)
-                write = add | refit
-                rect = jax.tree.map(lambda a, v: a.at[i].set(jnp.where(write, v, a[i])), rect, r)
-                return (rect, z_lo.at[i].set(jnp.where(write, lo[k], z_lo[i])),
-                        z_hi.at[i].set(jnp.where(write, hi[k], z_hi[i])),
-                        valid.at[i].set(valid[i] | add), fa.at[i].set(jnp.where(add, f, fa[i])),
-                        fb.at[i].set(jnp.where(add, -1, jnp.where(both, f, fb[i]))),
-                        visited.at[i].set(visited[i] | both),
+                i = jnp.where(add, one_hot(jnp.argmax(free), c.S), m)
+                write = i & (add | refit)
+                rect = jax.tree.map(lambda a, v: jnp.where(write.reshape((-1,) + (1,) * (a.ndim - 1)), v, a), rect, r)
+                return (rect, jnp.where(write, lo[k], z_lo), jnp.where(write, hi[k], z_hi),
+                        valid | (i & add), jnp.where(i & add, f, fa),
+                        jnp.where(i & add, -1, jnp.where(i & both, f, fb)), visited | (i & both),
                         overflow | (ok & ~match & ~jnp.any(free)))
 
+            exists = inst.cells >= c.min_stair_cells            # the parts that exist, in order:
+            order = jnp.argsort(~exists, stable=True)                # a floor has a few of its 2S
             rect, z_lo, z_hi, valid, fa, fb, visited, overflow = jax.lax.fori_loop(
-                0, 2 * c.S, body, (edge_rects(topo), topo.z_lo, topo.z_hi, topo.valid, topo.floor_a,
+                0, jnp.sum(exists), body, (edge_rects(topo), topo.z_lo, topo.z_hi, topo.valid, topo.floor_a,
                                topo.floor_b, topo.visited, topo.overflow))
             s = jnp.maximum(topo.stair, 0)
             refit = (topo.state == ON_STAIR) & (topo.stair >= 0) & (rect.cells[s] != topo.cells[s])

@@ -315,13 +315,13 @@ def test_kept_window_moves_to_an_agent_that_stood_still(buildings):
 
 def test_cli_multi_floor_runs_a_learned_policy_at_its_training_M(tmp_path):
     """The shipped LITE-2D was trained at M=480: --multi-floor builds the small buildings on an
-    M=480 grid for every method, so its global channels have the cells per pixel it learned on
-    (and the start floor is explored)."""
+    M=480 grid (for every method: there is one world), so its global channels have the cells per
+    pixel it learned on (and the start floor is explored)."""
     res = ev.main(["--multi-floor", "--buildings", "1", "--floors-per-building", "2", "--split", "val",
-                   "--methods", "random", "--checkpoint", str(ev.SHIPPED / "lite2d"),
+                   "--methods", "", "--checkpoint", str(ev.SHIPPED / "lite2d"),
                    "--frames-per-floor", "50", "--video", "0", "--out", str(tmp_path / "run")])
     assert res["world"]["M"] == 480 and res["topology"]["M"] == 480 and res["world"]["L"] == 240
-    assert [r["method"] for r in res["rows"]] == ["Random goals", "LITE-2D"]
+    assert [r["method"] for r in res["rows"]] == ["LITE-2D"]
     assert all(0.0 < max(b["coverage"]) <= 1.0 for m in res["buildings"].values() for b in m)
 
 

@@ -51,6 +51,23 @@ def stair_instances_np(stair_map, K, min_cells, join=0):
     return [(sizes[i],) + fit_rectangle_np(lab == i + 1) for i in big]
 
 
+def stair_parts_np(stair_map, K, min_cells, join, below, above):
+    """{part index: mask}: the components as stair_instances_np, one with cells both below and above
+    split into those not below (k) and those below (K + k), each kept if it has min_cells."""
+    grown = ndimage.binary_dilation(stair_map, np.ones((2 * join + 1,) * 2)) if join else stair_map
+    lab, n = ndimage.label(grown, structure=np.ones((3, 3)))
+    lab[~stair_map] = 0
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+    parts = {}
+    for k, i in enumerate([i for i in range(n) if sizes[i] >= min_cells][:K]):
+        comp = lab == i + 1
+        split = (comp & below).any() and (comp & above).any()
+        for j, m in ((k, comp & ~(below & split)), (K + k, comp & below & split)):
+            if m.sum() >= min_cells:
+                parts[j] = m
+    return parts
+
+
 def choose_stair_np(t, rc, hyst):
     """k* by the rule's words: open stairs of this floor (fewest fails, then nearest), else a
     traversed stair towards the nearest floor with work left (breadth-first over floors)."""
@@ -144,7 +161,7 @@ def test_stair_instances_match_numpy(seed):
     m |= rng.random(m.shape) > 0.99                       # specks
     m &= (np.arange(M) % 5 < 2)[:, None] | (rng.random() < 0.5)   # treads' fronts only, or whole
     for K, join in ((CFG.S, 0), (2, 0), (CFG.S, 3)):
-        got = jax.jit(lambda m, K, n, join: T.fit_rectangle(T.stair_components(m, K, n, join)),
+        got = jax.jit(lambda m, K, n, join: T.fit_parts(T.stair_components(m, K, n, join), K),
                       static_argnums=(1, 2, 3))(jnp.asarray(m), K, CFG.min_stair_cells, join)
         ref = stair_instances_np(m, K, CFG.min_stair_cells, join)
         if join:                                           # the strips of one stair are joined
@@ -155,6 +172,35 @@ def test_stair_instances_match_numpy(seed):
             np.testing.assert_allclose(got.centre[k], cen, atol=1e-3)
             assert abs(float(np.dot(got.axis[k], ax))) > 1 - 1e-4
             np.testing.assert_allclose([got.half_len[k], got.half_wid[k]], [hl, hw], atol=1e-3)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_stair_parts_and_their_heights_match_numpy(seed):
+    """Stacked stairs: a component with cells both below and above the floor (z = 1 here) is split
+    by height; each part's lowest and highest known height."""
+    rng = np.random.default_rng(seed)
+    m = np.zeros((M, M), bool)
+    for _ in range(rng.integers(2, 5)):
+        m |= rotated_rect_mask(rng)
+    m |= rng.random(m.shape) > 0.99
+    z = np.where(rng.random((M, M)) < 0.3, np.nan, rng.uniform(-1, 4, (M, M)) * (rng.random() < 0.5)
+                 + rng.uniform(-1, 4, (M, M)) * (np.arange(M) > M / 2)[None]).astype(np.float32)
+    below, above = z < 0.9, z > 1.1
+    K, n = 4, CFG.min_stair_cells
+    part = np.asarray(jax.jit(T.stair_components, static_argnums=(1, 2, 3))(
+        jnp.asarray(m), K, n, 2, jnp.asarray(below), jnp.asarray(above)))
+    ref = stair_parts_np(m, K, n, 2, below, above)
+    assert any(j >= K for j in ref)                                  # some were split
+    assert set(np.unique(part[part >= 0])) == set(ref)
+    for j, mask in ref.items():
+        assert np.array_equal(part == j, mask), j
+    lo, hi = (np.asarray(v) for v in T.height_range(jnp.asarray(part), 2 * K, jnp.asarray(z)))
+    for j in range(2 * K):
+        known = z[part == j][np.isfinite(z[part == j])]
+        if known.size:
+            assert (lo[j], hi[j]) == (known.min(), known.max())
+        else:
+            assert np.isnan(lo[j]) and np.isnan(hi[j])
 
 
 def random_topology(rng):
