@@ -11,7 +11,7 @@ import pytest
 
 import eval as ev
 from envs import depth, frontier
-from envs.building import STAIR, export_building, stack_buildings, stair_ends
+from envs.building import STAIR, export_building, pad_building, stack_buildings, stair_ends
 from envs.floor import EXPLORABLE, NAVIGABLE
 from envs.mesh_import import grid_size, z_up_mesh
 from envs.multifloor import (MultiFloorWorld, depth_scenes, floor_coverage, generate_buildings,
@@ -25,6 +25,11 @@ from lite_jax.explorers import nearest_frontier
 
 WORLD = WorldConfig(L=240, M=240, episode_frames=500)   # eval.py's MULTI_FLOOR_WORLD
 MFW = MultiFloorWorld(WORLD)
+NF = nearest_frontier(MFW.world)
+# One program each, shared by the tests (and, through the run's XLA cache, by the test workers):
+# batches of two buildings of two floors and three stair slots (procedural ones padded to three).
+RUN_NF = jax.jit(lambda k, bb: run_building_episodes(MFW, bb, NF, k))
+RESET, VRESET, VSTEP = jax.jit(MFW.reset), jax.jit(jax.vmap(MFW.reset)), jax.jit(jax.vmap(MFW.step))
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +40,11 @@ def buildings():
 
 def as_jnp(tree):
     return jax.tree.map(jnp.asarray, tree)
+
+
+def batch_of(buildings):
+    """``buildings`` as one batch in the tests' shape (two floors, three stair slots)."""
+    return as_jnp(stack_buildings([pad_building(b, 2, 3) for b in buildings]))
 
 
 # --- kernels against numpy references ------------------------------------------------------------
@@ -123,34 +133,33 @@ def test_floor_coverage_matches_numpy(buildings):
 
 # --- end to end ----------------------------------------------------------------------------------
 def test_two_floor_building_explored_end_to_end(buildings):
-    """Nearest Frontier inside the topology, 2D sensing: both floors, then AllExplored.
+    """Nearest Frontier inside the topology, 2D sensing: both floors, then AllExplored, in each
+    building of the batch.
 
     The threshold: on small single floors Nearest Frontier reaches CR 0.97 in 500 frames (Table I
     on CPU); here a floor is also left at T_thre = 250 frames without a new cell, and the stair's
     walled-off end and its closed ring are pockets a frontier explorer may leave, so 0.8."""
-    b = buildings[1]
-    batch = as_jnp(stack_buildings([b]))
-    run = jax.jit(lambda k, bb: run_building_episodes(MFW, bb, nearest_frontier(MFW.world), k))
-    out = jax.device_get(run(jax.random.PRNGKey(0), batch))
-    trace, topo = out["trace"], jax.tree.map(lambda x: x[0], out["topology"])
-    floors = trace["floor"][:, 0]
-    assert bool(out["all_explored"][0]) and int(out["floors_reached"][0]) == 2
-    assert set(floors) == {0, 1} and floors[0] == b.start_floor          # it changed floors
-    assert T.ON_STAIR in set(trace["state"][:, 0]) and trace["state"][-1, 0] == T.ALL_EXPLORED
-    assert np.all(out["coverage"][0] > 0.8), out["coverage"]
-    k = int(np.argmax(topo.visited))
-    assert topo.visited[k] and {int(topo.floor_a[k]), int(topo.floor_b[k])} == {0, 1}  # the edge
-    assert int(out["frames"][0]) < MFW.frames_per_floor * 2                     # before the budget
-    # the agent stands where it fits, on the floor step_pose says; the maps hold no false obstacle
-    w = jax.tree.map(lambda x: x[0], out["world"])
-    f = int(floors[-1])
-    assert b.cells[f][int(w.pose[0]), int(w.pose[1])] & NAVIGABLE
-    node_floor = report.node_floors(topo, b.floor_z, MFW.fst.config.floor_tol_m)
-    for i, fl in enumerate(node_floor):
-        if fl >= 0:
-            obst = (np.asarray(topo.belief[i]) & OBSTACLE) > 0
-            assert np.all((b.cells[fl][obst] & 3) > 0)                # OCCUPIED | OUTSIDE
-            assert np.all(b.cells[fl][(np.asarray(topo.belief[i]) & VISITED) > 0] & NAVIGABLE)
+    out = jax.device_get(RUN_NF(jax.random.PRNGKey(0), batch_of(buildings[::-1])))
+    for j, b in enumerate(buildings[::-1]):
+        trace, topo = out["trace"], jax.tree.map(lambda x: x[j], out["topology"])
+        floors = trace["floor"][:, j]
+        assert bool(out["all_explored"][j]) and int(out["floors_reached"][j]) == 2
+        assert set(floors) == {0, 1} and floors[0] == b.start_floor          # it changed floors
+        assert T.ON_STAIR in set(trace["state"][:, j]) and trace["state"][-1, j] == T.ALL_EXPLORED
+        assert np.all(out["coverage"][j] > 0.8), out["coverage"]
+        k = int(np.argmax(topo.visited))
+        assert topo.visited[k] and {int(topo.floor_a[k]), int(topo.floor_b[k])} == {0, 1}  # the edge
+        assert int(out["frames"][j]) < MFW.frames_per_floor * 2                     # before the budget
+        # the agent stands where it fits, on the floor step_pose says; the maps hold no false obstacle
+        w = jax.tree.map(lambda x: x[j], out["world"])
+        f = int(floors[-1])
+        assert b.cells[f][int(w.pose[0]), int(w.pose[1])] & NAVIGABLE
+        node_floor = report.node_floors(topo, b.floor_z, MFW.fst.config.floor_tol_m)
+        for i, fl in enumerate(node_floor):
+            if fl >= 0:
+                obst = (np.asarray(topo.belief[i]) & OBSTACLE) > 0
+                assert np.all((b.cells[fl][obst] & 3) > 0)                # OCCUPIED | OUTSIDE
+                assert np.all(b.cells[fl][(np.asarray(topo.belief[i]) & VISITED) > 0] & NAVIGABLE)
 
 
 def test_turning_stairs_are_climbed(tmp_path):
@@ -163,8 +172,7 @@ def test_turning_stairs_are_climbed(tmp_path):
         turning_stair_mesh(kind).export(tmp_path / f"{kind}.ply")
     bs, _ = load_building_meshes(tmp_path, "z", multiple=WORLD.L)
     assert [len(b.stair_on) for b in bs] == [3, 3]
-    run = jax.jit(lambda k, bb: run_building_episodes(MFW, bb, nearest_frontier(MFW.world), k))
-    out = jax.device_get(run(jax.random.PRNGKey(0), as_jnp(stack_buildings(bs))))
+    out = jax.device_get(RUN_NF(jax.random.PRNGKey(0), batch_of(bs)))
     assert np.all(out["floors_reached"] == 2) and np.all(out["all_explored"])
     assert np.all(out["coverage"] > 0.9), out["coverage"]
 
@@ -193,17 +201,16 @@ def test_depth_sensing_maps_the_floor_and_a_stair(buildings):
 
 
 def test_vmap_equals_single_runs(buildings):
-    batch = as_jnp(stack_buildings(buildings))
+    batch = batch_of(buildings)
     B, n = len(buildings), 3
     keys = jax.random.split(jax.random.PRNGKey(2), B)
     actions = jax.random.uniform(jax.random.PRNGKey(3), (n, B, 2), minval=0, maxval=WORLD.L)
-    reset, step = jax.jit(MFW.reset), jax.jit(MFW.step)
-    sb = jax.jit(jax.vmap(MFW.reset))(keys, batch)
-    vstep = jax.jit(jax.vmap(MFW.step))
-    singles = [reset(keys[i], jax.tree.map(lambda x: x[i], batch)) for i in range(B)]
+    step = jax.jit(MFW.step)
+    sb = VRESET(keys, batch)
+    singles = [RESET(keys[i], jax.tree.map(lambda x: x[i], batch)) for i in range(B)]
     for t in range(n):
         ks = jax.random.split(jax.random.PRNGKey(10 + t), B)
-        sb = vstep(ks, sb, actions[t], batch)
+        sb = VSTEP(ks, sb, actions[t], batch)
         singles = [step(ks[i], singles[i], actions[t, i], jax.tree.map(lambda x: x[i], batch))
                    for i in range(B)]
     for i in range(B):
@@ -227,13 +234,25 @@ def test_table3_rows_and_markdown():
     assert lines[3].startswith("| B | 0.388(±0.096) | **150**(±0) | **0.500** |") and lines[3].endswith("| – |")
 
 
-def test_cli_multi_floor_writes_every_output(tmp_path):
+def test_cli_multi_floor_on_building_meshes_writes_every_output(buildings, tmp_path):
+    """--meshes: real buildings from mesh files (here the two procedural ones exported, z up), on
+    one grid, a multiple of L, that holds both footprints; each is found with its floors and the
+    explorers cover them; table3.md / .csv / .json and the first building's maps and topology."""
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    export_building(buildings[0], folder / "a.obj")
+    export_building(buildings[1], folder / "b.obj")
+    (folder / "notes.txt").write_text("not a mesh")
     out = tmp_path / "run"
-    res = ev.main(["--multi-floor", "--buildings", "1", "--floors-per-building", "2", "--split", "val",
-                   "--methods", "random,nearest_frontier", "--frames-per-floor", "50",
-                   "--set", "L=120", "--video", "1", "--out", str(out)])
+    res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "random,nearest_frontier",
+                   "--frames-per-floor", "50", "--set", "L=120", "--video", "1", "--out", str(out)])
+    assert res["meshes"] == ["a.obj", "b.obj"] and res["floors"] == [2, 2]
+    need = max(grid_size(z_up_mesh(folder / n, "z")[0]) for n in res["meshes"])
+    M = res["world"]["M"]
+    assert M % 120 == 0 and need <= M < need + 120 and res["topology"]["M"] == M
     assert [(r["method"], r["buildings"], r["floors"]) for r in res["rows"]] == \
-        [("Random goals", 1, 2), ("Nearest Frontier", 1, 2)]
+        [("Random goals", 2, 4), ("Nearest Frontier", 2, 4)]
+    assert all(0.05 < max(r["coverage"]) <= 1.0 for r in res["buildings"]["Nearest Frontier"])
     files = {p.name for p in out.iterdir()}
     assert files == {"table3.md", "table3.csv", "table3.json"} | {
         f"{k}-{m}-0{f}.png" for m in ("random-goals", "nearest-frontier")
@@ -247,31 +266,11 @@ def test_cli_multi_floor_writes_every_output(tmp_path):
     for name in files - {"table3.md", "table3.csv", "table3.json"}:
         img = cv2.imread(str(out / name))
         assert img is not None and min(img.shape[:2]) > 50, name
-    with pytest.raises(SystemExit, match="--rows is not used with --multi-floor"):
-        ev.main(["--multi-floor", "--methods", "random", "--rows", str(tmp_path / "b.md")])
-
-
-def test_cli_multi_floor_on_building_meshes(buildings, tmp_path):
-    """--meshes: real buildings from mesh files (here the two procedural ones exported, z up), on
-    one grid, a multiple of L, that holds both footprints; each is found with its floors and the
-    explorer covers them."""
-    folder = tmp_path / "meshes"
-    folder.mkdir()
-    export_building(buildings[0], folder / "a.obj")
-    export_building(buildings[1], folder / "b.obj")
-    (folder / "notes.txt").write_text("not a mesh")
-    out = tmp_path / "run"
-    res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "nearest_frontier",
-                   "--frames-per-floor", "50", "--set", "L=120", "--video", "0", "--out", str(out)])
-    assert res["meshes"] == ["a.obj", "b.obj"] and res["floors"] == [2, 2]
-    need = max(grid_size(z_up_mesh(folder / n, "z")[0]) for n in res["meshes"])
-    M = res["world"]["M"]
-    assert M % 120 == 0 and need <= M < need + 120 and res["topology"]["M"] == M
-    assert all(0.05 < max(r["coverage"]) <= 1.0 for r in res["buildings"]["Nearest Frontier"])
     for bad, says in ((["--meshes", str(folder), "--preset", "small"], "--preset is not used with --meshes"),
                       (["--meshes", str(tmp_path / "none")], "none: no such mesh file or folder"),
                       (["--meshes", str(out)], "run: no mesh files in the folder"),
-                      (["--meshes", str(folder / "a.obj"), "--up", "z", "--map-M", "120"], "a.obj: .*needs M >= ")):
+                      (["--meshes", str(folder / "a.obj"), "--up", "z", "--map-M", "120"], "a.obj: .*needs M >= "),
+                      (["--rows", str(tmp_path / "b.md")], "--rows is not used with --multi-floor")):
         with pytest.raises(SystemExit, match=says):
             ev.main(["--multi-floor", "--methods", "random"] + bad)
     with pytest.raises(SystemExit, match="--meshes and --up are --multi-floor options"):
@@ -290,26 +289,27 @@ def test_kept_window_moves_to_an_agent_that_stood_still(buildings):
     """GoingToStair keeps the planning window and field for the same goal while the agent moves;
     one that stood still over a decision gets a window around it (the way round may lie outside
     the kept one), and every decision records the path length it was taken at."""
-    state = MFW.reset(jax.random.PRNGKey(0), as_jnp(buildings[0]))
+    state = RESET(jax.random.PRNGKey(0), jax.tree.map(lambda x: x[0], batch_of(buildings)))
     ws = state.world
     shifted = ws.window + jnp.array([40, -30], jnp.int32)         # the agent still in its middle half
     ws = replace(ws, window=shifted, goal=jnp.floor(ws.pose[:2]) + jnp.array([30.0, -20.0]),
                  path_length=jnp.float32(3.0))
     topo = replace(state.topo, state=jnp.int32(T.GOING_TO_STAIR), target=jnp.int32(0),
                    centre=state.topo.centre.at[0].set(ws.goal))          # heading for stair 0's c_k
-    kept = MFW._aim(ws, topo, ws.goal, moved=True)
+    aim, decide = jax.jit(MFW._aim), jax.jit(MFW.decide)
+    kept = aim(ws, topo, ws.goal, True)
     assert np.array_equal(kept.window, shifted) and np.array_equal(kept.field, ws.field)
-    moved_to = MFW._aim(ws, topo, ws.goal, moved=False)
+    moved_to = aim(ws, topo, ws.goal, False)
     assert np.array_equal(moved_to.window, MFW.world.local_top_left(ws.pose))
     assert not np.array_equal(moved_to.window, shifted)
-    explorer = MFW._aim(ws, replace(topo, state=jnp.int32(T.EXPLORING_FLOOR)), ws.goal, moved=True)
+    explorer = aim(ws, replace(topo, state=jnp.int32(T.EXPLORING_FLOOR)), ws.goal, True)
     assert np.array_equal(explorer.window, MFW.world.local_top_left(ws.pose))   # never kept there
     s = replace(state, world=ws, topo=topo, aim_path=jnp.float32(2.9))            # moved 0.1 m
     action = T.local_action(ws.goal, ws.pose, WORLD.L)
-    after = MFW.decide(s, action)
+    after = decide(s, action)
     assert float(after.aim_path) == 3.0
     assert np.array_equal(after.world.window, MFW.world.local_top_left(ws.pose))
-    after = MFW.decide(replace(s, aim_path=jnp.float32(0.0)), action)            # moved 3 m
+    after = decide(replace(s, aim_path=jnp.float32(0.0)), action)            # moved 3 m
     assert np.array_equal(after.world.window, shifted)
 
 
@@ -329,26 +329,28 @@ def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
     """In ExploringFloor the 2D explorer's observation is the planner's map: every stair cell seen
     is an obstacle there, so Nearest Frontier's goal never lies on a stair (it once chose a
     stairwell's unseen far end, which the planner may not enter, and stood still)."""
-    b = as_jnp(buildings[0])
-    state = MFW.reset(jax.random.PRNGKey(1), b)
-    choose = nearest_frontier(MFW.world)
-    step = jax.jit(lambda k, s: MFW.step(k, s, choose(k, jax.tree.map(lambda x: x[None],
-                                                                      MFW.observe(s)))[0], b))
+    batch = batch_of(buildings)
+    state = VRESET(jax.random.split(jax.random.PRNGKey(1), 2), batch)
+
+    @jax.jit
+    def choose(k, s):
+        obs = jax.vmap(MFW.observe)(s)
+        return NF(k, obs), obs
+
     checked = 0
-    for i in range(40):
-        state = step(jax.random.PRNGKey(i), state)
-        t = state.topo
-        if int(t.state) != T.EXPLORING_FLOOR:
-            continue
-        stairs = np.asarray(t.stair_map[int(t.floor)])
-        if not stairs.any():
-            continue
-        obs = MFW.observe(state)
-        local = np.asarray(frontier.crop(jnp.asarray(stairs), MFW.world.local_top_left(state.world.pose),
-                                         WORLD.L, False))   # the stair cells in the local window
-        assert np.all(np.asarray(obs.maps[0])[local] == 1)          # the local obstacle channel
-        goal = np.asarray(choose(jax.random.PRNGKey(99), jax.tree.map(lambda x: x[None], obs))[0])
-        g = np.asarray(MFW.world.goal_from_action(state.world, goal)).astype(int)
-        assert not stairs[min(max(g[0], 0), WORLD.M - 1), min(max(g[1], 0), WORLD.M - 1)]
-        checked += 1
+    for i in range(30):
+        goals, obs = choose(jax.random.PRNGKey(i), state)
+        for j in range(2):
+            t = jax.tree.map(lambda x: x[j], state.topo)
+            stairs = np.asarray(t.stair_map[max(int(t.floor), 0)])
+            if int(t.state) != T.EXPLORING_FLOOR or not stairs.any():
+                continue
+            ws = jax.tree.map(lambda x: x[j], state.world)
+            local = np.asarray(frontier.crop(jnp.asarray(stairs), MFW.world.local_top_left(ws.pose),
+                                             WORLD.L, False))   # the stair cells in the local window
+            assert np.all(np.asarray(obs.maps[j, 0])[local] == 1)          # the local obstacle channel
+            g = np.asarray(MFW.world.goal_from_action(ws, goals[j])).astype(int)
+            assert not stairs[min(max(g[0], 0), WORLD.M - 1), min(max(g[1], 0), WORLD.M - 1)]
+            checked += 1
+        state = VSTEP(jax.random.split(jax.random.PRNGKey(100 + i), 2), state, goals, batch)
     assert checked >= 5
