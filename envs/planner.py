@@ -1,12 +1,13 @@
 """The local planner: a geodesic distance field (first-order Eikonal) and the action that follows it.
 
 The paper uses the Fast Marching Method. FMM's heap does not vectorise, so the same first-order
-upwind Eikonal equation |grad u| = 1 is solved by Jacobi iteration: every cell takes the standard
-two-point upwind update from its four neighbours. Run to convergence it agrees with scikit-fmm
+upwind Eikonal equation |grad u| = 1 is solved by red-black sweeps: every cell of one colour of a
+checkerboard takes the standard two-point upwind update from its four neighbours, then every
+cell of the other. Run to convergence it agrees with scikit-fmm
 (``order=1``; see tests/test_planner.py for the tolerance).
 
 In the world the field lives on a coarse planning window (the local map at decision time, every
-``stride`` cells pooled) and is warm-started: a few Jacobi sweeps per frame on the current known
+``stride`` cells pooled) and is warm-started: a few sweeps per frame on the current known
 map, so it tracks obstacles as they are discovered and costs a fixed amount per frame. Known
 obstacles are dilated by the agent's radius; unknown space counts as free (it is what the agent
 explores); values that a new obstacle invalidates are raised back to their source at once. The goal is a soft source: every free cell starts at ``goal_weight`` x its straight-line
@@ -22,7 +23,8 @@ BIG = 1e6  # the field's value in blocked cells
 
 
 def eikonal_update(u):
-    """One Jacobi sweep of the first-order upwind Eikonal update (unit speed, unit cells)."""
+    """The first-order upwind Eikonal update of every cell from its neighbours (unit speed, unit
+    cells)."""
     p = jnp.pad(u, 1, constant_values=BIG)
     a = jnp.minimum(p[:-2, 1:-1], p[2:, 1:-1])   # best vertical neighbour
     b = jnp.minimum(p[1:-1, :-2], p[1:-1, 2:])   # best horizontal neighbour
@@ -32,15 +34,24 @@ def eikonal_update(u):
 
 
 def relax(u, blocked, source, iters, unroll=1):
-    """``iters`` Jacobi sweeps of u = min(source, eikonal_update(u)), blocked cells at BIG.
+    """``iters`` sweeps of u = min(source, eikonal_update(u)), blocked cells at BIG, red-black:
+    even sweeps update the cells whose row + column is even, odd sweeps the others.
 
     A cell whose neighbours no longer support its value (a path through it was cut by a newly
     found obstacle) is raised straight back to its source value instead of creeping up one cell
     per sweep, so the field stays an upper bound and the agent never waits in a stale pit.
+    Updating all cells at once (Jacobi) with that rule lets neighbours that hold each other up
+    swap values every sweep (one raised, the other lowered from it; seen as a checkerboard round
+    an agent standing on a stair landing). Red-black, a cell's neighbours are all of the other
+    colour and move in the sweep between: a stale field settles in fewer sweeps
+    (tests/test_planner.py).
     """
-    def body(_, u):
+    red = (jnp.arange(u.shape[-2])[:, None] + jnp.arange(u.shape[-1])) % 2 == 0
+
+    def body(i, u):
         t = jnp.minimum(source, eikonal_update(u))
-        return jnp.where(blocked, BIG, jnp.where(t > u + 1e-3, source, t))
+        new = jnp.where(t > u + 1e-3, source, t)
+        return jnp.where(blocked, BIG, jnp.where(red == (i % 2 == 0), new, u))
     return jax.lax.fori_loop(0, iters, body, u, unroll=unroll)
 
 

@@ -123,9 +123,11 @@ def eikonal_update(u):
 
 
 def relax(u, blocked, source, iters):
-    for _ in range(iters):
+    red = np.add.outer(np.arange(u.shape[0]), np.arange(u.shape[1])) % 2 == 0
+    for i in range(iters):
         t = np.minimum(source, eikonal_update(u))
-        u = np.where(blocked, BIG, np.where(t > u + 1e-3, source, t))
+        new = np.where(t > u + 1e-3, source, t)
+        u = np.where(blocked, BIG, np.where(red if i % 2 == 0 else ~red, new, u))
     return u
 
 

@@ -45,7 +45,7 @@ class WorldConfig:
     n_rays: int = 128             # rays per frame (128 keeps gaps < 1.1 cells at 5 m)
     depth_noise_m: float = 0.0    # std of Gaussian depth noise (m)
     plan_stride: int = 2          # planner cell = plan_stride x cell_size
-    plan_iters: int = 8           # Jacobi sweeps of the Eikonal field per frame
+    plan_iters: int = 8           # red-black sweeps (one colour each) of the Eikonal field per frame
     plan_goal_weight: float = 20.0  # soft-source weight (detour ratio beyond which a goal counts as unreachable)
     plan_dirs: int = 24           # directions on the planner's look-ahead ring
     d_min: float = 10.0           # D_min (cells); 10 makes r_f continuous

@@ -14,7 +14,7 @@ skfmm = pytest.importorskip("skfmm")
 
 @pytest.mark.parametrize("seed", range(3))
 def test_eikonal_field_agrees_with_scikit_fmm(seed):
-    """Run to convergence, the Jacobi Eikonal field equals scikit-fmm's first-order FMM distance
+    """Run to convergence, the red-black Eikonal field equals scikit-fmm's first-order FMM distance
     within 1e-3 cells (measured: < 3e-5), and both leave the same cells unreachable."""
     rng = np.random.default_rng(seed)
     n = 80
@@ -30,6 +30,21 @@ def test_eikonal_field_agrees_with_scikit_fmm(seed):
     unreachable = np.ma.getmaskarray(d_ref) | blocked
     assert np.array_equal(u >= planner.BIG, unreachable)
     np.testing.assert_allclose(u[~unreachable], d_ref.data[~unreachable], atol=1e-3)
+
+
+def test_a_stale_field_settles_to_the_fresh_one():
+    """A field whose values no longer hold (pits everywhere, as when the map changes under a kept
+    field) reaches the field relaxed from the source within 200 sweeps, in each of 16 random
+    maps. Sweeping all cells at once (Jacobi, before red-black) missed it in 3 of these 16:
+    neighbours that hold each other up swap a raised and a lowered value every sweep."""
+    for trial in range(16):
+        rng = np.random.default_rng(trial)
+        n = 30
+        blocked = ndimage.binary_dilation(rng.random((n, n)) < 0.03, iterations=1)
+        src = jnp.asarray(planner.soft_source((n, n), jnp.asarray(rng.uniform(0, n, 2)), 20.0))
+        fresh = planner.relax(jnp.where(blocked, planner.BIG, src), blocked, src, 300)
+        stale = jnp.asarray(np.where(blocked, planner.BIG, rng.uniform(0, 50, (n, n))), jnp.float32)
+        np.testing.assert_allclose(planner.relax(stale, blocked, src, 200), fresh, atol=1e-2, err_msg=f"map {trial}")
 
 
 def room_world(L=96, M=96):
@@ -66,7 +81,7 @@ def test_goal_inside_a_closed_box_leads_to_the_nearest_reachable_cell():
     world, params, f = room_world()
     r0 = (96 - 70) // 2
     goal = np.array([r0 + 60.0, r0 + 60.0])       # inside the closed box
-    s = run_to(world, params, goal, frames=10)   # it first looks for a way in along unseen walls
+    s = run_to(world, params, goal, frames=16)   # it first looks for a way in along unseen walls
     pos = np.asarray(s.pose[:2])
     nav = np.asarray(f.cells) & fl.NAVIGABLE > 0
     rr, cc = np.nonzero(nav)
