@@ -8,7 +8,8 @@
   state = mfw.step(key, state, action, building)               # one decision (25 frames)
 
 The state holds the 2D world's EnvState for the agent on its current floor (its belief is that
-floor node's map, ``topo.belief[topo.floor]``, with the frame just sensed), the 3D pose
+floor node's map, ``topo.belief[topo.floor]``, with the frame just sensed and, off the floor on
+a stair, what the frames there saw), the 3D pose
 (x, y, z, yaw) and the building's floor under the agent (``envs.building.step_pose``), and the
 Topology. One frame (``frame_step``):
   1. the 2D local planner moves the agent on the current floor's map (``planning_belief``): the
@@ -190,7 +191,14 @@ class MultiFloorWorld:
         topo0, ws = state.topo, state.world
         pose = jnp.stack([ws.pose[0], ws.pose[1], state.pose[2], ws.pose[2]])
         topo = self.fst.update(topo0, pose, frame_map, stair_obs, coverage, stair_z)
-        ws = replace(ws, belief=topo.belief[jnp.maximum(topo.floor, 0)] | frame_map)
+        # off the floor (on a stair) the topology's floor map stands still; the planner keeps what
+        # the frames there see while the floor stays, so an obstacle turned out of view does not
+        # open a way that the next look closes (an agent on a landing turned to and fro for
+        # hundreds of frames)
+        f = jnp.maximum(topo.floor, 0)
+        off = (topo.floor == topo0.floor) & (jnp.abs(state.pose[2] - topo.z[f]) > self.fst.config.floor_tol_m)
+        kept = jnp.where(off, ws.belief, topo.belief[f])
+        ws = replace(ws, belief=kept | topo.belief[f] | frame_map)
         goal, stop = self.fst.choose_goal(topo, ws.goal)
         switch = (topo.state != topo0.state) & (topo.state != EXPLORING_FLOOR)
         ws = jax.lax.cond(switch, lambda w: self._aim(w, topo, goal), lambda w: w, ws)

@@ -354,3 +354,20 @@ def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
             checked += 1
         state = VSTEP(jax.random.split(jax.random.PRNGKey(100 + i), 2), state, goals, batch)
     assert checked >= 5
+
+
+def test_planner_keeps_what_the_frames_on_a_stair_saw(buildings):
+    """Off the floor (on a stair) the topology's floor map stands still, and the planner's map
+    keeps the obstacles the frames there saw while the floor stays: one turned out of view once
+    opened a way that the next look closed, and an agent on a landing turned to and fro."""
+    s = RESET(jax.random.PRNGKey(0), jax.tree.map(lambda x: x[0], batch_of(buildings)))
+    s = replace(s, pose=s.pose.at[2].set(s.pose[2] + 1.0))          # 1 m up a stair, floor 0
+    perceive = jax.jit(MFW.perceive)
+    M, cell = WORLD.M, (7, 9)
+    assert not np.asarray(s.world.belief)[cell] & OBSTACLE
+    seen = jnp.zeros((M, M), jnp.uint8).at[cell].set(OBSTACLE | EXPLORED)
+    none, no_stairs = jnp.zeros((M, M), jnp.uint8), jnp.zeros((M, M), bool)
+    later = perceive(perceive(s, seen, no_stairs), none, no_stairs)
+    assert int(later.topo.floor) == int(s.topo.floor) == 0
+    assert np.asarray(later.world.belief)[cell] & OBSTACLE                 # kept for the planner
+    assert not np.asarray(later.topo.belief[0])[cell] & OBSTACLE           # not in the floor's map
