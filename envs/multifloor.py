@@ -161,7 +161,7 @@ class MultiFloorWorld:
         """The current floor node's explored ratio of ``cells``' explorable area with this frame,
         where z is at that node's height (else -1: the node and the floor may differ)."""
         f = jnp.maximum(topo.floor, 0)
-        on_node = (topo.floor >= 0) & (jnp.abs(z - topo.z[f]) <= self.fst.config.floor_tol_m)
+        on_node = self.fst.on_floor(topo, z)
         explorable = (cells & EXPLORABLE) > 0
         seen = ((topo.belief[f] | frame_map) & EXPLORED) > 0
         cr = jnp.sum(seen & explorable) / jnp.maximum(jnp.sum(explorable), 1)
@@ -196,7 +196,7 @@ class MultiFloorWorld:
         # open a way that the next look closes (an agent on a landing turned to and fro for
         # hundreds of frames)
         f = jnp.maximum(topo.floor, 0)
-        off = (topo.floor == topo0.floor) & (jnp.abs(state.pose[2] - topo.z[f]) > self.fst.config.floor_tol_m)
+        off = (topo.floor == topo0.floor) & ~self.fst.on_floor(topo, state.pose[2])
         kept = jnp.where(off, ws.belief, topo.belief[f])
         ws = replace(ws, belief=kept | topo.belief[f] | frame_map)
         goal, stop = self.fst.choose_goal(topo, ws.goal)

@@ -535,6 +535,10 @@ class FloorStairTopology:
                           [jnp.asarray(explorer_goal, jnp.float32), to_stair, climb], here)
         return goal, topo.state == ALL_EXPLORED
 
+    def on_floor(self, topo, z):
+        """Whether z lies at the current floor node's height (within floor_tol_m): not on a stair."""
+        return (topo.floor >= 0) & (jnp.abs(z - topo.z[jnp.maximum(topo.floor, 0)]) <= self.config.floor_tol_m)
+
     def climb(self, topo):
         """OnStair's goal and the way the planner may take to it (a Rect of cells freed on the map
         it plans on): past the far end the heights of the stair's cells seen show (any stair
@@ -562,7 +566,7 @@ class FloorStairTopology:
     def _step(self, topo, pose, belief, stair_obs, stair_z, coverage):
         state0 = topo.state
         topo = self._identify_floor(topo, pose[2])
-        on_floor = jnp.abs(pose[2] - topo.z[topo.floor]) <= self.config.floor_tol_m
+        on_floor = self.on_floor(topo, pose[2])
         topo = self._map(topo, belief, stair_obs, stair_z, on_floor)
         topo = self._grow_edges(topo, on_floor, pose[:2])
         topo = self._grow_climbed(topo, stair_obs, stair_z, on_floor)
