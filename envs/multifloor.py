@@ -124,8 +124,9 @@ class MultiFloorWorld:
     def sense(self, building, scene, floor, rc_pose, pose, key):
         """(this frame's map uint8 [M, M], stair cells seen bool [M, M], their world z float32
         [M, M] (NaN: not a stair cell seen; "2d": the building's stair heights, as a depth camera
-        measures them), the camera's (depth, labels) [H, W] (depth sensing; [1, 1] zeros with
-        "2d")) on ``floor`` at ``rc_pose`` (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
+        measures them: where stairs are stacked in a stairwell, the one nearest the agent's z, as
+        ``step_pose`` walks), the camera's (depth, labels) [H, W] (depth sensing; [1, 1] zeros
+        with "2d")) on ``floor`` at ``rc_pose`` (row, col, yaw) = ``pose`` (x, y, z, yaw)."""
         c = self.config
         empty = jnp.zeros((c.M, c.M), jnp.uint8)
         if self.sensing == "2d":
@@ -133,7 +134,10 @@ class MultiFloorWorld:
             m = self.world.sense(empty, cells, rc_pose, key)
             raw = (jnp.zeros((1, 1), jnp.float32), jnp.zeros((1, 1), jnp.int32))
             stair = ((m & EXPLORED) > 0) & ((cells & STAIR) > 0)
-            return m, stair, jnp.where(stair, building.stair_height[floor].astype(jnp.float32), jnp.nan), raw
+            h = building.stair_height.astype(jnp.float32)                  # [F, M, M]: per floor,
+            near = jnp.argmin(jnp.where(jnp.isnan(h), jnp.inf, jnp.abs(h - pose[2])), 0)   # its pieces
+            z = jnp.take_along_axis(h, near[None], 0)[0]
+            return m, stair, jnp.where(stair, z, jnp.nan), raw
         from envs import depth
         d, label = depth.depth_camera(self.model, scene, pose, height=self.depth_hw[0],
                                       width=self.depth_hw[1], hfov_deg=c.hfov_deg,

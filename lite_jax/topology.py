@@ -317,23 +317,31 @@ def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
     gaps up to 2 x join cells are bridged); the first K in raster order of the grown component's
     first cell. With ``below`` and ``above`` (bool [h, w]: cells lower / higher than the floor)
     its part in [0, 2K): a component with cells both below and above is split into those not
-    below (k), then those below (K + k) (stairs stacked in one stairwell: the one going up from
-    the floor and the one coming up to it are one component in plan); each part kept if it has
-    ``min_cells``."""
-    grown = stair_map if join == 0 else jax.lax.reduce_window(
-        stair_map, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
-    lab = jnp.where(stair_map, frontier.frontier_clusters(grown), -1)   # labelled by their first cell
-    big = frontier.cluster_sizes(lab) >= max(min_cells, 1)              # at the label's flat index
-    order = jnp.cumsum(big) - 1
-    at = jnp.maximum(lab, 0)
-    part = jnp.where((lab >= 0) & big[at] & (order[at] < K), order[at], -1).astype(jnp.int32)
+    below and those below (stairs stacked in one stairwell: the one going up from the floor and
+    the one coming up to it are one component in plan), and each side into its own components
+    (the foot of the stair going up and its landing, seen apart, join only through the one
+    coming up); the parts with ``min_cells``, the first 2K: those not below in raster order,
+    then those below."""
+    grow = lambda m: m if join == 0 else jax.lax.reduce_window(
+        m, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
+
+    def components(mask, n):
+        lab = jnp.where(mask, frontier.frontier_clusters(grow(mask)), -1)   # by their first cell
+        big = frontier.cluster_sizes(lab) >= max(min_cells, 1)              # at the label's flat index
+        order = jnp.cumsum(big) - 1
+        at = jnp.maximum(lab, 0)
+        return jnp.where((lab >= 0) & big[at] & (order[at] < n), order[at], -1).astype(jnp.int32)
+
+    part = components(stair_map, K)
     if below is None:
         return part
     n_below, n_above = part_sums(part, K, below, above).T
-    both = at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0
-    part = jnp.where(both & below, part + K, part)
-    size = part_sums(part, 2 * K, 1.0)[:, 0]
-    return jnp.where(at_parts(part, size) >= max(min_cells, 1), part, -1)
+    split = (at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0) & below
+    # both sides labelled at once, one above the other with a gap the growing does not bridge
+    h, w = stair_map.shape
+    gap = jnp.zeros((2 * join + 1, w), bool)
+    two = components(jnp.concatenate([(part >= 0) & ~split, gap, split]), 2 * K)
+    return jnp.where(split, two[h + gap.shape[0]:], two[:h])
 
 
 def height_range(part, n, z):
@@ -638,7 +646,9 @@ class FloorStairTopology:
         also in OnStair while z is still at the floor: from the foot of a flight the agent sees all
         of it, where from beside it saw a corner (whose moments gave a skewed axis that walked the
         climb into the side wall); the entrance is then the side the agent (at the foot) is on.
-        Edges are never removed."""
+        Edges are not removed, except that the pieces of one stair seen apart merge: an edge of
+        this floor, not resolved, whose centre lies in a part's refitted rectangle is dropped (its
+        slot free for a new edge)."""
         c = self.config
         f = topo.floor
         cells = jnp.sum(topo.stair_map[f], dtype=jnp.int32)
@@ -655,7 +665,7 @@ class FloorStairTopology:
             floor_z = jnp.where(topo.seen, topo.z, jnp.nan)
 
             def body(j, e):   # one-hot selects, not scatters (i, m differ per building under vmap)
-                rect, z_lo, z_hi, valid, fa, fb, visited, overflow = e
+                rect, z_lo, z_hi, valid, fa, fb, visited, overflow, fresh = e
                 k = order[j]
                 r = jax.tree.map(lambda a: a[k], inst)
                 ok = r.cells >= c.min_stair_cells
@@ -674,6 +684,11 @@ class FloorStairTopology:
                 m = one_hot(jnp.where(jnp.any(same), jnp.argmax(same), jnp.argmax(cross | twin)), c.S)
                 match = jnp.any(same | cross | twin)
                 refit = ok & match & jnp.any(m & (fa == f) & (r.cells > rect.cells))
+                # the pieces of one stair seen apart (a flight's foot, its landing) that the part
+                # refitted to now holds: one edge, not one per piece (never a stair in use)
+                merged = refit & same & ~m & inside_rectangle(rect.centre, r, 0.0) & ~visited & (fb < 0) \
+                    & (slot != topo.stair) & (slot != topo.arriving)
+                valid = valid & ~merged
                 both = ok & match & jnp.any(m & twin & (fb < 0))              # its other end: resolved
                 free = ~valid
                 add = ok & ~match & jnp.any(free)
@@ -683,20 +698,22 @@ class FloorStairTopology:
                 return (rect, jnp.where(write, lo[k], z_lo), jnp.where(write, hi[k], z_hi),
                         valid | (i & add), jnp.where(i & add, f, fa),
                         jnp.where(i & add, -1, jnp.where(i & both, f, fb)), visited | (i & both),
-                        overflow | (ok & ~match & ~jnp.any(free)))
+                        overflow | (ok & ~match & ~jnp.any(free)), fresh | (i & add))
 
             exists = inst.cells >= c.min_stair_cells            # the parts that exist, in order:
             order = jnp.argsort(~exists, stable=True)                # a floor has a few of its 2S
-            rect, z_lo, z_hi, valid, fa, fb, visited, overflow = jax.lax.fori_loop(
+            slot = jnp.arange(c.S)
+            rect, z_lo, z_hi, valid, fa, fb, visited, overflow, fresh = jax.lax.fori_loop(
                 0, jnp.sum(exists), body, (edge_rects(topo), topo.z_lo, topo.z_hi, topo.valid, topo.floor_a,
-                               topo.floor_b, topo.visited, topo.overflow))
+                               topo.floor_b, topo.visited, topo.overflow, jnp.zeros(c.S, bool)))
             s = jnp.maximum(topo.stair, 0)
             refit = (topo.state == ON_STAIR) & (topo.stair >= 0) & (rect.cells[s] != topo.cells[s])
             side = entrance_side(rc, rect.centre[s], rect.axis[s])
             return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                            half_wid=rect.half_wid, cells=rect.cells, z_lo=z_lo, z_hi=z_hi, valid=valid,
                            floor_a=fa, floor_b=fb, visited=visited, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
-                           entrance=topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s])),
+                           fails=jnp.where(fresh, 0, topo.fails), unreachable=topo.unreachable & ~fresh,
+                           entrance=jnp.where(fresh, 1.0, topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s]))),
                            climb_map=topo.climb_map & ~refit)
 
         return jax.lax.cond(may, grow, lambda t: t, topo)

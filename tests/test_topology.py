@@ -52,20 +52,25 @@ def stair_instances_np(stair_map, K, min_cells, join=0):
 
 
 def stair_parts_np(stair_map, K, min_cells, join, below, above):
-    """{part index: mask}: the components as stair_instances_np, one with cells both below and above
-    split into those not below (k) and those below (K + k), each kept if it has min_cells."""
-    grown = ndimage.binary_dilation(stair_map, np.ones((2 * join + 1,) * 2)) if join else stair_map
-    lab, n = ndimage.label(grown, structure=np.ones((3, 3)))
-    lab[~stair_map] = 0
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-    parts = {}
-    for k, i in enumerate([i for i in range(n) if sizes[i] >= min_cells][:K]):
-        comp = lab == i + 1
+    """{part index: mask}: the components as stair_instances_np; one with cells both below and above
+    split into those not below and those below, each side into its own components (grown by join
+    as the map); the parts of min_cells numbered in raster order of their first cell, those not
+    below first, the first 2K."""
+    grow = lambda m: ndimage.binary_dilation(m, np.ones((2 * join + 1,) * 2)) if join else m
+
+    def components(m):
+        lab, n = ndimage.label(grow(m), structure=np.ones((3, 3)))
+        lab[~m] = 0
+        return [lab == i + 1 for i in range(n) if (lab == i + 1).sum() >= min_cells]
+
+    sides = [[], []]
+    for comp in components(stair_map)[:K]:
         split = (comp & below).any() and (comp & above).any()
-        for j, m in ((k, comp & ~(below & split)), (K + k, comp & below & split)):
-            if m.sum() >= min_cells:
-                parts[j] = m
-    return parts
+        sides[0] += [comp & ~below] if split else [comp]
+        sides[1] += [comp & below] if split else []
+    parts = [p for side in sides for p in sorted(
+        (q for m in side if m.any() for q in components(m)), key=lambda q: np.flatnonzero(q)[0])]
+    return dict(enumerate(parts[:2 * K]))
 
 
 def choose_stair_np(t, rc, hyst):
@@ -190,7 +195,8 @@ def test_stair_parts_and_their_heights_match_numpy(seed):
     part = np.asarray(jax.jit(T.stair_components, static_argnums=(1, 2, 3))(
         jnp.asarray(m), K, n, 2, jnp.asarray(below), jnp.asarray(above)))
     ref = stair_parts_np(m, K, n, 2, below, above)
-    assert any(j >= K for j in ref)                                  # some were split
+    whole = stair_parts_np(m, K, n, 2, below, np.zeros_like(above)).values()   # nothing split
+    assert any(not any(np.array_equal(p, q) for q in whole) for p in ref.values())   # some were split
     assert set(np.unique(part[part >= 0])) == set(ref)
     for j, mask in ref.items():
         assert np.array_equal(part == j, mask), j
@@ -201,6 +207,20 @@ def test_stair_parts_and_their_heights_match_numpy(seed):
             assert (lo[j], hi[j]) == (known.min(), known.max())
         else:
             assert np.isnan(lo[j]) and np.isnan(hi[j])
+
+
+def test_a_side_of_a_stairwell_seen_in_two_pieces_is_two_parts():
+    """From a floor between two stacked stairs: the foot of the stair going up and a landing of it
+    seen apart, joined in plan only through the stair coming up below them, are two parts (one
+    part of both gave a rectangle reaching past the stairwell, entered from outside it)."""
+    m = np.zeros((M, M), bool)
+    m[10:20, 10:70] = True
+    z = np.full((M, M), np.nan, np.float32)
+    z[10:20, 10:22], z[10:20, 22:58], z[10:20, 58:70] = 1.0, 0.0, 2.0      # floor at z = 1
+    part = np.asarray(jax.jit(T.stair_components, static_argnums=(1, 2, 3))(
+        jnp.asarray(m), 4, 40, 2, jnp.asarray(z < 0.9), jnp.asarray(z > 1.1)))
+    assert (part[10:20, 10:22] == 0).all() and (part[10:20, 58:70] == 1).all() and (part[10:20, 22:58] == 2).all()
+    assert part.max() == 2 and (part[~m] == -1).all()
 
 
 def random_topology(rng):
@@ -466,6 +486,24 @@ def test_graph_grows_without_duplicates():
     assert int(t.valid.sum()) == 2 and int(t.floor_a[1]) == 0 and int(t.floor_b[1]) == -1
     np.testing.assert_allclose(t.centre[1], [12.5, 52], atol=1e-4)
     assert abs(abs(float(t.axis[1, 0])) - 1) < 1e-5               # run along rows
+
+
+def test_pieces_of_one_stair_seen_apart_merge():
+    """A flight's foot and its landing seen apart are two parts, two edges; once the flight
+    between them is seen the part holding both refits one edge and the other is dropped."""
+    whole = np.zeros((M, M), bool)
+    whole[30:36, 14:44] = True
+    col = np.arange(M)[None, :] + 0.5
+    z = np.where(whole, np.clip((col - 14) / 22, 0, 1) * 1.5 * np.ones((M, 1)), np.nan).astype(np.float32)
+    pieces = whole & ((col < 24) | (col > 36))
+    s = Script().frame(15, 15, stair=pieces, stair_z=z)
+    assert int(s.topo.valid.sum()) == 2
+    s.frame(15, 15, stair=whole, stair_z=z)
+    t = s.topo
+    assert int(t.valid.sum()) == 1
+    k = int(np.flatnonzero(np.asarray(t.valid))[0])
+    np.testing.assert_allclose(t.centre[k], [33, 29], atol=1e-3)
+    assert abs(float(t.half_len[k]) - 15) < 1e-3 and int(t.floor_b[k]) == -1
 
 
 def test_going_to_the_nearest_stair():
