@@ -50,17 +50,19 @@ def frontier_reward(d, d_min, d_max):
     return jnp.where(d >= d_max, 0.0, jnp.where(d >= d_min, 0.05 / jnp.maximum(d, 1e-6), 0.005))
 
 
-def frontier_clusters(mask):
+def frontier_clusters(mask, init=None):
     """8-connected components of ``mask``: int32 labels (the smallest flat index of the component's
     cells; -1 off the mask).
 
     Min-label propagation with pointer jumping (label = label[label]) until nothing changes: a
     few rounds for compact clusters, at most one per cell of the longest path in a component.
+    ``init`` (int32 [h, w]): labels to start from, each the flat index of a cell of the same
+    component (its own index, or a label known already: those components take one round).
     """
     h, w = mask.shape
     n = h * w
     big = jnp.int32(n)
-    lab0 = jnp.where(mask, jnp.arange(n, dtype=jnp.int32).reshape(h, w), big)
+    lab0 = jnp.where(mask, jnp.arange(n, dtype=jnp.int32).reshape(h, w) if init is None else init, big)
 
     def round_(lab):
         p = jnp.pad(lab, 1, constant_values=big)

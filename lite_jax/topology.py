@@ -325,23 +325,29 @@ def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
     grow = lambda m: m if join == 0 else jax.lax.reduce_window(
         m, False, jax.lax.bitwise_or, (2 * join + 1,) * 2, (1, 1), "SAME")
 
-    def components(mask, n):
-        lab = jnp.where(mask, frontier.frontier_clusters(grow(mask)), -1)   # by their first cell
+    def components(mask, n, init=None):
+        """(each cell's part, the grown map's labels: each component's first cell)."""
+        raw = frontier.frontier_clusters(grow(mask), init)
+        lab = jnp.where(mask, raw, -1)
         big = frontier.cluster_sizes(lab) >= max(min_cells, 1)              # at the label's flat index
         order = jnp.cumsum(big) - 1
         at = jnp.maximum(lab, 0)
-        return jnp.where((lab >= 0) & big[at] & (order[at] < n), order[at], -1).astype(jnp.int32)
+        return jnp.where((lab >= 0) & big[at] & (order[at] < n), order[at], -1).astype(jnp.int32), raw
 
-    part = components(stair_map, K)
+    part, raw = components(stair_map, K)
     if below is None:
         return part
     n_below, n_above = part_sums(part, K, below, above).T
-    split = (at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0) & below
-    # both sides labelled at once, one above the other with a gap the growing does not bridge
+    both = at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0
+    split = both & below
+    # both sides labelled at once, one above the other with a gap the growing does not bridge;
+    # the components not split start from their labels (one round where none is split)
     h, w = stair_map.shape
-    gap = jnp.zeros((2 * join + 1, w), bool)
-    two = components(jnp.concatenate([(part >= 0) & ~split, gap, split]), 2 * K)
-    return jnp.where(split, two[h + gap.shape[0]:], two[:h])
+    g = 2 * join + 1
+    idx = jnp.arange((2 * h + g) * w, dtype=jnp.int32).reshape(2 * h + g, w)
+    init = idx.at[:h].set(jnp.where(grow(both), idx[:h], raw))   # a split component's cells: their own
+    two, _ = components(jnp.concatenate([(part >= 0) & ~split, jnp.zeros((g, w), bool), split]), 2 * K, init)
+    return jnp.where(split, two[h + g:], two[:h])
 
 
 def height_range(part, n, z):
