@@ -14,8 +14,8 @@ from envs import depth, frontier
 from envs.building import STAIR, export_building, pad_building, stack_buildings, stair_ends
 from envs.floor import EXPLORABLE, NAVIGABLE
 from envs.mesh_import import grid_size, z_up_mesh
-from envs.multifloor import (MultiFloorWorld, depth_scenes, floor_coverage, generate_buildings,
-                             run_building_episodes)
+from envs.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, floor_coverage,
+                             generate_buildings, run_building_episodes)
 from envs.pytree import replace
 from envs.sensor import EXPLORED, OBSTACLE, VISITED
 from envs.world import WorldConfig
@@ -186,14 +186,13 @@ def test_2d_sensing_on_stacked_stairs_sees_the_flight_nearest_the_agent(tmp_path
     from tests.test_building import stacked_stair_mesh
     stacked_stair_mesh().export(tmp_path / "stacked.ply")
     b = load_building_mesh(tmp_path / "stacked.ply", up="z", M=WORLD.M)
-    sense = jax.jit(lambda bj, rc, pose: MFW.sense(bj, None, 1, rc, pose, jax.random.PRNGKey(0))[1:3])
+    sense = jax.jit(lambda bj, pose: MFW.sense(bj, None, 1, cell_pose(pose, bj.origin, bj.resolution), pose,
+                                               jax.random.PRNGKey(0))[1:3])
     xs, ys = np.meshgrid(np.arange(2.3, 4.1, 0.05), np.arange(4.1, 4.9, 0.05))
     flight = np.zeros((WORLD.M, WORLD.M), bool)                    # the second flights' footprint
     flight[tuple(np.moveaxis(world_to_cell(b, np.stack([xs, ys], -1)), -1, 0))] = True
     for x, y, z, yaw, lo, hi in ((1.5, 4.5, 3.0, 0.0, 1.5, 3.0), (4.8, 4.5, 4.49, np.pi, 4.6, 6.0)):
-        rc = np.r_[(np.array([y, x]) - np.asarray(b.origin)[::-1]) / float(b.resolution), yaw]
-        stair, sz = (np.asarray(v) for v in sense(as_jnp(b), jnp.asarray(rc, jnp.float32),
-                                                  jnp.asarray([x, y, z, yaw], jnp.float32)))
+        stair, sz = (np.asarray(v) for v in sense(as_jnp(b), jnp.asarray([x, y, z, yaw], jnp.float32)))
         seen = stair & flight
         assert seen.sum() > 100, (x, y)
         assert np.all((sz[seen] > lo) & (sz[seen] < hi)), (x, y, np.nanmin(sz[seen]), np.nanmax(sz[seen]))
