@@ -84,6 +84,8 @@ class TopologyConfig:
                                     # (a landing), the agent turns to look for the next flight
     down_m: float = 0.1             # stair cells this far below / above the floor go down / up from
                                     # it: a region with both is two stairs (stacked in a stairwell)
+    end_look_m: float = 1.0         # GoingToStair, no stair cell near the agent: the nearest within
+                                    # this says whether it is at an end at the floor's height
 
     @property
     def min_rise(self):
@@ -791,7 +793,8 @@ class FloorStairTopology:
         at = lambda i: jax.tree.map(lambda a: a[jnp.maximum(i, 0)], rects)
         climbed = jnp.maximum(topo.stair, 0)
         m = math.ceil(c.on_stair_margin) + 2                          # cells round the agent
-        n = min(c.M, 2 * m + 1)
+        look = c.end_look_m / c.cell_size
+        n = min(c.M, 2 * max(m, math.ceil(look)) + 1)
         tl = window_at(rc, n, c.M)
         cut = lambda a: jax.lax.dynamic_slice(a, tl, (n, n))
         d2 = jnp.sum((cell_centres(n, n, tl) - rc) ** 2, -1)
@@ -799,10 +802,15 @@ class FloorStairTopology:
         on_seen = jnp.any(cut(topo.climb_seen) & (d2 <= c.on_stair_margin ** 2))
         # GoingToStair steps on at an end at the floor's height: not where every stair cell near
         # the agent lies higher or lower (a walled landing, the side of a flight, that a rectangle
-        # fitted to a part seen reaches past)
-        close = cut(topo.stair_map[f]) & (d2 <= m ** 2)
-        off_floor = jnp.abs(cut(topo.stair_z[f]) - topo.z[f]) > c.floor_tol_m     # False where unknown
-        at_end = ~jnp.any(close) | jnp.any(close & ~off_floor)
+        # fitted to a part seen reaches past); with none near (the moments of an uneven part reach
+        # past its cells), not where the nearest within end_look_m lies higher or lower
+        stair = cut(topo.stair_map[f])
+        at_floor = ~(jnp.abs(cut(topo.stair_z[f]) - topo.z[f]) > c.floor_tol_m)   # True where unknown
+        close = stair & (d2 <= m ** 2)
+        d2_seen = jnp.where(stair & (d2 <= look ** 2), d2, jnp.inf)
+        nearest = jnp.argmin(d2_seen)
+        at_end = jnp.where(jnp.any(close), jnp.any(close & at_floor),
+                           ~jnp.isfinite(d2_seen.reshape(-1)[nearest]) | at_floor.reshape(-1)[nearest])
         e_on_stair = jnp.where(on, (topo.stair >= 0) & (on_seen | on_climbed_stair(
                                    rc, at(topo.stair), topo.entrance[climbed], c.on_stair_margin, c.match_margin)),
                                (k_star >= 0) & inside_rectangle(rc, at(k_star), c.on_stair_margin) & at_end)

@@ -708,6 +708,26 @@ def test_a_stair_is_stepped_on_at_its_floors_end():
     assert s.states[-1] == OS and float(s.topo.entrance[0]) == -1
 
 
+@pytest.mark.parametrize("block_at_top", [True, False])
+def test_a_stair_is_not_stepped_on_beside_it_where_its_rectangle_reaches_past(block_at_top):
+    """A flight seen with a block of stair cells at one end (a landing at its top, 3 m up, or at
+    its foot, at the floor's height) fits a rectangle wider than the flight: within it but beside
+    the flight, with no stair cell near, the nearest stair cell within end_look_m decides. Beside
+    the flight 2.3 m up the agent goes on (it was stepped on there); by the block at the floor's
+    height it steps on."""
+    col = np.arange(M)[None, :] + 0.5
+    stair = STAIR.copy()
+    stair[24:40, slice(36, 44) if block_at_top else slice(12, 20)] = True
+    z = np.where(stair, np.clip((col - 20) / 16, 0, 1) * 3.0 * np.ones((M, 1)), np.nan).astype(np.float32)
+    s = Script().frame(15, 15, cov=0.5, stair=stair, stair_z=z).frame(15, 15, cov=0.99)
+    assert s.states[-1] == GTS
+    rect = jax.tree.map(lambda a: a[0], T.edge_rects(s.topo))
+    rc = (26.0, 32.0) if block_at_top else (26.0, 23.0)             # 4.5 / 3.5 cells from the nearest
+    assert bool(T.inside_rectangle(jnp.array(rc), rect, CFG.on_stair_margin))
+    s.frame(*rc, gain=False)
+    assert s.states[-1] == (GTS if block_at_top else OS)
+
+
 def test_floor_without_stair():
     s = Script().frame(10, 10, cov=0.5, times=3).frame(10, 10, cov=0.96)
     assert s.states == [EF, EF, EF, AE] and int(s.topo.valid.sum()) == 0
