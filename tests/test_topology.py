@@ -712,9 +712,9 @@ def test_a_stair_is_stepped_on_at_its_floors_end():
 def test_a_stair_is_not_stepped_on_beside_it_where_its_rectangle_reaches_past(block_at_top):
     """A flight seen with a block of stair cells at one end (a landing at its top, 3 m up, or at
     its foot, at the floor's height) fits a rectangle wider than the flight: within it but beside
-    the flight, with no stair cell near, the nearest stair cell within end_look_m decides. Beside
-    the flight 2.3 m up the agent goes on (it was stepped on there); by the block at the floor's
-    height it steps on."""
+    the flight, with no stair cell near, the nearest stair cell within end_look_m decides: where
+    it is 2.3 m up the agent stays in GoingToStair (the old rule stepped on there); by the block
+    at the floor's height it steps on."""
     col = np.arange(M)[None, :] + 0.5
     stair = STAIR.copy()
     stair[24:40, slice(36, 44) if block_at_top else slice(12, 20)] = True
