@@ -284,10 +284,11 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     ``beyond_stair`` past them along the climb's direction there (the gradient of the heights
     within ``climb_band_m`` of them), a flight's far end. Short of it (a landing, or a flight seen
     only in part): those cells themselves, and once the agent is within ``landing_look`` of them a
-    point ``beyond_stair`` to its left, so it turns and sees the next flight of a turning stair. Returns (goal (row, col), ok, the way out: a
-    Rect from the far cells to the goal, as wide as they are): not ok where fewer than
-    ``min_stair_cells`` heights are known, or past a far end they do not rise (the rectangle's
-    goal then)."""
+    point ``beyond_stair`` to its left, so it turns and sees the next flight of a turning stair.
+    Where the heights there do not rise (a flat top, or a wide landing with the next flight's
+    first steps), the climb's direction there is the way from the agent to them. Returns (goal
+    (row, col), ok, the way out: a Rect from the far cells to the goal, as wide as they are): not
+    ok where fewer than ``min_stair_cells`` heights are known (the rectangle's goal then)."""
     c = config
     known = seen & jnp.isfinite(z)
     n = jnp.sum(known)
@@ -300,12 +301,15 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     centres = cell_centres(*known.shape)
     far = jnp.sum(jnp.where(top[..., None], centres, 0.0), (0, 1)) / jnp.maximum(jnp.sum(top), 1)
     rise = jnp.sqrt(jnp.sum(g * g))
-    u = g / jnp.maximum(rise, 1e-9)
+    far_map = far + jnp.asarray(top_left, jnp.float32)
+    to_far = far_map - pose[:2]
+    flat = (det <= 1e-3) | (rise < c.min_rise)                 # no direction there
+    u = jnp.where(flat, to_far / jnp.maximum(jnp.linalg.norm(to_far), 1e-6), g / jnp.maximum(rise, 1e-9))
     across = jnp.sum((centres - far) * jnp.stack([-u[1], u[0]]), -1)
     wide = half_extent(jnp.sum(jnp.where(top, across ** 2, 0.0)) / jnp.maximum(jnp.sum(top), 1))
-    far = far + jnp.asarray(top_left, jnp.float32)
+    far = far_map
     floor_reached = jnp.where(up, e - z_from, e + z_from) >= c.floor_gap_m
-    ok = (n >= c.min_stair_cells) & (~floor_reached | ((det > 1e-3) & (rise >= c.min_rise)))
+    ok = n >= c.min_stair_cells
     near = jnp.linalg.norm(pose[:2] - far) <= c.landing_look
     left = pose[:2] + c.beyond_stair * jnp.stack([jnp.cos(pose[3]), -jnp.sin(pose[3])])
     out = jnp.where(floor_reached, c.beyond_stair, 0.0)

@@ -566,6 +566,22 @@ def test_climb_goal_follows_a_turning_stair():
     assert not ok                                                          # nothing seen: the rectangle's
 
 
+def test_climb_goal_past_a_wide_landing_goes_on_away_from_the_agent():
+    """A wide landing seen with the first step of the next flight (as on a stacked stairwell's mid
+    landing): the highest cells reach floor_gap_m above the floor left, but the heights within
+    climb_band_m of them barely rise, so they give no direction. The goal is then beyond_stair past
+    those cells on the way from the agent to them (it was the rectangle's goal, not ok)."""
+    z, a, land, b = l_stair_heights()
+    first = b & (np.mgrid[:M, :M][0] < 21)                             # 10 cells at 1.625 m
+    cfg = dataclasses.replace(CFG, floor_gap_m=1.6)
+    pose = jnp.array([15.0, 32.0, 1.5, 0.0], jnp.float32)
+    g, ok, way = jax.jit(lambda seen: T.climb_goal(seen, jnp.asarray(z), pose, 0.0, cfg))(jnp.asarray(land | first))
+    far = np.array([20.5, 35.0])
+    to_far = (far - np.asarray(pose[:2])) / np.linalg.norm(far - np.asarray(pose[:2]))
+    assert ok and np.allclose(g, far + cfg.beyond_stair * to_far, atol=1e-3)
+    assert np.allclose(way.axis, to_far, atol=1e-3)
+
+
 # --- cases that must not break it ------------------------------------------------------------------
 def test_unreachable_stair():
     other = np.zeros((M, M), bool)
