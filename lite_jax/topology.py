@@ -299,15 +299,14 @@ def climb_goal(seen, z, pose, z_from, config, top_left=(0, 0), up=None):
     g, det = (a[0] for a in height_gradient(jnp.where(known & (h >= e - c.climb_band_m), 0, -1), 1, h))
     top = known & (h >= e - 0.1)
     centres = cell_centres(*known.shape)
-    far = jnp.sum(jnp.where(top[..., None], centres, 0.0), (0, 1)) / jnp.maximum(jnp.sum(top), 1)
+    far_w = jnp.sum(jnp.where(top[..., None], centres, 0.0), (0, 1)) / jnp.maximum(jnp.sum(top), 1)
+    far = far_w + jnp.asarray(top_left, jnp.float32)                  # in the map
     rise = jnp.sqrt(jnp.sum(g * g))
-    far_map = far + jnp.asarray(top_left, jnp.float32)
-    to_far = far_map - pose[:2]
+    to_far = far - pose[:2]
     flat = (det <= 1e-3) | (rise < c.min_rise)                 # no direction there
     u = jnp.where(flat, to_far / jnp.maximum(jnp.linalg.norm(to_far), 1e-6), g / jnp.maximum(rise, 1e-9))
-    across = jnp.sum((centres - far) * jnp.stack([-u[1], u[0]]), -1)
+    across = jnp.sum((centres - far_w) * jnp.stack([-u[1], u[0]]), -1)
     wide = half_extent(jnp.sum(jnp.where(top, across ** 2, 0.0)) / jnp.maximum(jnp.sum(top), 1))
-    far = far_map
     floor_reached = jnp.where(up, e - z_from, e + z_from) >= c.floor_gap_m
     ok = n >= c.min_stair_cells
     near = jnp.linalg.norm(pose[:2] - far) <= c.landing_look

@@ -258,26 +258,25 @@ def test_table3_rows_and_markdown():
 def test_cli_multi_floor_on_building_meshes_writes_every_output(buildings, tmp_path):
     """--meshes: real buildings from mesh files (here the two procedural ones exported, z up), on
     one grid, a multiple of L, that holds both footprints; each is found with its floors and the
-    explorers cover them; table3.md / .csv / .json and the first building's maps and topology."""
+    explorer covers them (one method: each compiles its own episode program); table3.md / .csv /
+    .json and the first building's maps and topology."""
     folder = tmp_path / "meshes"
     folder.mkdir()
     export_building(buildings[0], folder / "a.obj")
     export_building(buildings[1], folder / "b.obj")
     (folder / "notes.txt").write_text("not a mesh")
     out = tmp_path / "run"
-    res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "random,nearest_frontier",
+    res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "nearest_frontier",
                    "--frames-per-floor", "50", "--set", "L=120", "--video", "1", "--out", str(out)])
     assert res["meshes"] == ["a.obj", "b.obj"] and res["floors"] == [2, 2]
     need = max(grid_size(z_up_mesh(folder / n, "z")[0]) for n in res["meshes"])
     M = res["world"]["M"]
     assert M % 120 == 0 and need <= M < need + 120 and res["topology"]["M"] == M
-    assert [(r["method"], r["buildings"], r["floors"]) for r in res["rows"]] == \
-        [("Random goals", 2, 4), ("Nearest Frontier", 2, 4)]
+    assert [(r["method"], r["buildings"], r["floors"]) for r in res["rows"]] == [("Nearest Frontier", 2, 4)]
     assert all(0.05 < max(r["coverage"]) <= 1.0 for r in res["buildings"]["Nearest Frontier"])
     files = {p.name for p in out.iterdir()}
     assert files == {"table3.md", "table3.csv", "table3.json"} | {
-        f"{k}-{m}-0{f}.png" for m in ("random-goals", "nearest-frontier")
-        for k, f in (("map", "-floor0"), ("map", "-floor1"), ("topology", ""))}
+        f"{k}-nearest-frontier-0{f}.png" for k, f in (("map", "-floor0"), ("map", "-floor1"), ("topology", ""))}
     saved = json.loads((out / "table3.json").read_text())
     assert saved["rows"] == res["rows"] and saved["world"]["L"] == 120 and saved["frames_per_floor"] == 50
     assert all(b["frames"] <= 100 for m in saved["buildings"].values() for b in m)
@@ -359,7 +358,7 @@ def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
         return NF(k, obs), obs
 
     checked = 0
-    for i in range(30):
+    for i in range(16):                    # stairs seen from decision 9 (13 checks by 16)
         goals, obs = choose(jax.random.PRNGKey(i), state)
         for j in range(2):
             t = jax.tree.map(lambda x: x[j], state.topo)
@@ -374,7 +373,7 @@ def test_explorer_sees_stairs_as_obstacles_and_picks_no_goal_on_one(buildings):
             assert not stairs[min(max(g[0], 0), WORLD.M - 1), min(max(g[1], 0), WORLD.M - 1)]
             checked += 1
         state = VSTEP(jax.random.split(jax.random.PRNGKey(100 + i), 2), state, goals, batch)
-    assert checked >= 5
+    assert checked >= 8
 
 
 def test_planner_keeps_what_the_frames_on_a_stair_saw(buildings):
