@@ -52,10 +52,6 @@ def on_four_devices(code):
     assert "ok" in r.stdout
 
 
-def test_sharded_update_equals_single_device():
-    """Equal updates over two iterations (optimiser state included): the single-device learner's
-    tests (test_ppo) then hold for the sharded one."""
-    on_four_devices(CHECK)
 
 
 EVAL = r"""
@@ -80,5 +76,8 @@ print("ok", np.asarray(cr[-1]))
 """
 
 
-def test_sharded_evaluation_equals_single_device():
-    on_four_devices(EVAL)
+def test_sharded_update_and_evaluation_equal_single_device():
+    """Equal updates over two iterations (optimiser state included): the single-device learner's
+    tests (test_ppo) then hold for the sharded one; and equal evaluation episodes. One interpreter
+    for both (each start imports jax and the project again)."""
+    on_four_devices(CHECK + EVAL)
