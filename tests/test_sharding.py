@@ -43,15 +43,14 @@ print("ok")
 
 
 def on_four_devices(code):
-    """Run ``code`` in a fresh interpreter with 4 virtual CPU devices; it prints "ok" when done."""
+    """Run ``code`` in a fresh interpreter with 4 virtual CPU devices; each of its checks prints "ok" at its end."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
                        text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
-    assert "ok" in r.stdout
-
-
+    done = [line for line in r.stdout.splitlines() if line.startswith("ok")]
+    assert len(done) == code.count('print("ok"'), r.stdout               # every check ran to its end
 
 
 EVAL = r"""

@@ -29,9 +29,8 @@ def test_shipped_bundle_loads_and_answers(name):
 
 def test_shipped_lite2d_beats_random_goals_on_test_floors():
     """Short episodes (300 frames) of the bundle's world: where the learned policy's early lead is
-    widest, in a fraction of the CPU time of full ones (8 test floors, seed 0: 0.694 vs 0.617,
-    seeds 1 and 2: 0.596 vs 0.541, 0.664 vs 0.590; 16 floors, full 1000-frame episodes 0.920 vs
-    0.838)."""
+    widest, in a fraction of the CPU time of full ones (8 test floors, seed 0: 0.694 vs 0.617;
+    16 floors, full 1000-frame episodes 0.920 vs 0.838)."""
     policy, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
     world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=300))
     n = 8
