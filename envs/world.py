@@ -52,6 +52,7 @@ class WorldConfig:
     d_max: float = 40.0           # D_max (cells)
     frontier_weight: float = 10.0  # lambda
     area_scale: float = 0.1       # r_g = area gain (m^2) x area_scale
+    success_bonus: float = 0.0    # added to r on the decision that succeeds; not the paper's (0)
 
     def __post_init__(self):
         checks = [
@@ -308,11 +309,11 @@ class World:
 
         explored, covered = self.coverage(state, params)
         r_g = (explored - state.explored).astype(jnp.float32) * c.cell_size ** 2 * c.area_scale
-        reward = r_g + c.frontier_weight * r_f
         state = dataclasses.replace(state, explored=explored, covered=covered)
         cr = covered / jnp.maximum(params.explorable_cells[state.floor_id], 1)
         area = covered * c.cell_size ** 2
         success = cr > c.success_coverage
+        reward = r_g + c.frontier_weight * r_f + c.success_bonus * success
         done = (state.frame >= c.episode_frames) | success
         info = {
             "coverage_ratio": cr, "coverage_area": area, "path_length": state.path_length,
