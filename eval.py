@@ -59,7 +59,7 @@ PAPER_WORLD = WorldConfig()                                   # L=240, M=480, 10
 # multi-floor on CPU: small buildings and the paper's L (the planner plans inside the local map: a 6 m
 # one often cannot route to a stair round a detour)
 MULTI_FLOOR_WORLD = WorldConfig(L=240, M=240, episode_frames=500)
-TRAINING_ONLY = ("M", "d_min", "d_max", "frontier_weight", "area_scale")   # no effect on metrics
+TRAINING_ONLY = ("M", "d_min", "d_max", "frontier_weight", "area_scale", "success_bonus")   # no effect on metrics
 
 
 @dataclasses.dataclass

@@ -92,6 +92,16 @@ def cluster_sizes(lab):
     return jnp.zeros(n + 1, jnp.int32).at[jnp.where(lab >= 0, lab, n)].add(1)[:n]
 
 
+def label_sums(lab, n, *values):
+    """float32 [n, len(values)]: each value ([h, w], or a scalar) summed over the cells of each
+    label of ``lab`` (int [h, w]: the cell's label in [0, n), -1: none). A scatter of h * w cells,
+    not n masks of them."""
+    x = jnp.stack([jnp.broadcast_to(jnp.asarray(v, jnp.float32), lab.shape).reshape(-1) for v in values], -1)
+    if n == 1:                                                          # a mask: a plain sum is faster
+        return jnp.sum(jnp.where(lab.reshape(-1, 1) == 0, x, 0.0), 0, keepdims=True)
+    return jax.ops.segment_sum(x, jnp.where(lab >= 0, lab, n).reshape(-1), n + 1)[:n]
+
+
 def frontier_regions(mask, min_cells):
     """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells."""
     lab = frontier_clusters(mask)

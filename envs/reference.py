@@ -74,10 +74,11 @@ def frontier_edges(belief):
     return out
 
 
-def frontier_regions(mask, min_cells):
-    """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells (flood fill)."""
+def frontier_components(mask):
+    """The 8-connected components of ``mask`` (flood fill): lists of (row, col), in the order of
+    their first cell in row-major order."""
     h, w = mask.shape
-    out, done = np.zeros_like(mask), np.zeros_like(mask)
+    done, comps = np.zeros_like(mask), []
     for r0, c0 in zip(*np.nonzero(mask)):
         if done[r0, c0]:
             continue
@@ -91,9 +92,16 @@ def frontier_regions(mask, min_cells):
                     if 0 <= rr < h and 0 <= cc < w and mask[rr, cc] and not done[rr, cc]:
                         done[rr, cc] = True
                         todo.append((rr, cc))
+        comps.append(comp)
+    return comps
+
+
+def frontier_regions(mask, min_cells):
+    """Cells of ``mask`` in 8-connected components of at least ``min_cells`` cells."""
+    out = np.zeros_like(mask)
+    for comp in frontier_components(mask):
         if len(comp) >= min_cells:
-            for r, c in comp:
-                out[r, c] = True
+            out[tuple(np.array(comp).T)] = True
     return out
 
 

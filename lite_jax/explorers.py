@@ -109,10 +109,8 @@ def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
         n = L * L
         seg = jnp.where(lab >= 0, lab, n)
         size = frontier.cluster_sizes(lab)
-        rr = (jnp.arange(n) // L).astype(jnp.float32)
-        cc = (jnp.arange(n) % L).astype(jnp.float32)
-        cr = jax.ops.segment_sum(rr, seg, n + 1)[:n] / jnp.maximum(size, 1)
-        ccol = jax.ops.segment_sum(cc, seg, n + 1)[:n] / jnp.maximum(size, 1)
+        cr, ccol = (frontier.label_sums(lab, n, jnp.arange(n) // L, jnp.arange(n) % L)
+                    / jnp.maximum(size, 1)[:, None]).T
         nearest = jax.ops.segment_min(jnp.where(lab >= 0, d, jnp.inf), seg, n + 1)[:n]
         # U: unknown cells within R of each cluster centroid, on a coarse grid
         unknown = ((b & EXPLORED) == 0).reshape(L // stride, stride, L // stride, stride).sum((1, 3))

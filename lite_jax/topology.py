@@ -185,16 +185,6 @@ def half_extent(var):
     return jnp.sqrt(3 * jnp.maximum(var, 0.0) + 0.25)
 
 
-def part_sums(part, n, *values):
-    """float32 [n, len(values)]: each value ([h, w], or a scalar) summed over the cells of each
-    part of ``part`` (int [h, w]: the cell's part in [0, n), -1: none). A scatter of h * w cells,
-    not n masks of them."""
-    x = jnp.stack([jnp.broadcast_to(jnp.asarray(v, jnp.float32), part.shape).reshape(-1) for v in values], -1)
-    if n == 1:                                                          # a mask: a plain sum is faster
-        return jnp.sum(jnp.where(part.reshape(-1, 1) == 0, x, 0.0), 0, keepdims=True)
-    return jax.ops.segment_sum(x, jnp.where(part >= 0, part, n).reshape(-1), n + 1)[:n]
-
-
 def at_parts(part, v):
     """A per-part value ``v`` [n] at each cell of ``part`` (0 off the parts)."""
     return jnp.where(part >= 0, v[jnp.maximum(part, 0)], 0.0)
@@ -210,12 +200,12 @@ def fit_parts(part, n, z=None, min_rise=math.inf):
     than deep, whose long side is its width."""
     rc = cell_centres(*part.shape)
     r, c = rc[..., 0], rc[..., 1]
-    s = part_sums(part, n, 1.0, r, c)
+    s = frontier.label_sums(part, n, 1.0, r, c)
     cnt = s[:, 0]
     nn = jnp.maximum(cnt, 1.0)
     cr, cc = s[:, 1] / nn, s[:, 2] / nn
     dr, dc = r - at_parts(part, cr), c - at_parts(part, cc)
-    a, b, d = (part_sums(part, n, dr * dr, dr * dc, dc * dc) / nn[:, None]).T
+    a, b, d = (frontier.label_sums(part, n, dr * dr, dr * dc, dc * dc) / nn[:, None]).T
     rect = rectangle_from_moments(cnt, jnp.stack([cr, cc], -1), a, b, d)
     if z is None:
         return rect
@@ -243,11 +233,11 @@ def height_gradient(part, n, z):
     r, c = rc[..., 0], rc[..., 1]
     known = jnp.where((part >= 0) & jnp.isfinite(z), part, -1)
     zk = jnp.where(known >= 0, z, 0.0)
-    s = part_sums(known, n, 1.0, r, c, zk)
+    s = frontier.label_sums(known, n, 1.0, r, c, zk)
     nk = jnp.maximum(s[:, 0], 1.0)
     kr, kc, kz = s[:, 1] / nk, s[:, 2] / nk, s[:, 3] / nk
     er, ec, ez = r - at_parts(known, kr), c - at_parts(known, kc), zk - at_parts(known, kz)
-    ka, kb, kd, sr, sc = (part_sums(known, n, er * er, er * ec, ec * ec, er * ez, ec * ez) / nk[:, None]).T
+    ka, kb, kd, sr, sc = (frontier.label_sums(known, n, er * er, er * ec, ec * ec, er * ez, ec * ez) / nk[:, None]).T
     det = ka * kd - kb * kb
     safe = jnp.where(det > 1e-3, det, 1.0)
     g = jnp.stack([kd * sr - kb * sc, ka * sc - kb * sr], -1) / safe[:, None]
@@ -342,7 +332,7 @@ def stair_components(stair_map, K, min_cells, join=0, below=None, above=None):
     part, raw = components(stair_map, K)
     if below is None:
         return part
-    n_below, n_above = part_sums(part, K, below, above).T
+    n_below, n_above = frontier.label_sums(part, K, below, above).T
     both = at_parts(part, ((n_below > 0) & (n_above > 0)).astype(jnp.float32)) > 0
     split = both & below
     # both sides labelled at once, one above the other with a gap the growing does not bridge;

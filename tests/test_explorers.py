@@ -1,10 +1,11 @@
-"""The frontier baselines on a floor where the right answer is obvious."""
+"""The frontier baselines on a floor where the right answer is obvious, and against numpy references."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from envs import floor as fl
+from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
 from lite_jax.rollout import random_goals, run_episodes
@@ -120,3 +121,105 @@ def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
     assert gg.min() >= 0 and gg.max() < 240
     hist = np.histogram2d(gg[:, 0], gg[:, 1], bins=4, range=[[0, 240], [0, 240]])[0]
     assert hist.min() > 0.7 * B / 16, hist                     # uniform over the whole map
+
+
+# --- numpy references of the frontier baselines' goals ---------------------------------------------
+def geodesic_np(belief, world, sweeps):
+    """explorers.geodesic_from_agent in numpy: the coarse field from the local map's centre."""
+    from envs import reference as ref
+    c, s = world.config, world.config.plan_stride
+    blocked = ref.coarse_blocked((belief & OBSTACLE) > 0, s, world.plan_offsets)
+    P, a = c.L // s, c.L // 2 // s
+    blocked[a - 1:a + 2, a - 1:a + 2] = False
+    src = np.full((P, P), ref.BIG)
+    src[a, a] = 0.0
+    d = np.repeat(np.repeat(ref.relax(src, blocked, src, sweeps), s, 0), s, 1)
+    return np.where(d >= ref.BIG, np.inf, d * s)
+
+
+def nearest_frontier_np(belief, d, min_cells, min_d):
+    """(the frontier-region cells nearest by path beyond min_d, their distance); (None, inf) if none."""
+    from envs import reference as ref
+    f = ref.frontier_regions(ref.frontier_edges(belief), min_cells)
+    cost = np.where(f & (d >= min_d), d, np.inf)
+    return (f if np.isfinite(cost.min()) else None), cost.min()
+
+
+def utility_scores_np(belief, d, world, R, lam, stride=4):
+    """Each frontier cluster (8-connected edges) with S = U exp(-lam C): U the unknown cells (counted
+    on a stride-coarse grid, at its cell centres) within R of the cluster's centroid (of its cells'
+    integer indices), C the path length (m) to its nearest cell."""
+    from envs import reference as ref
+    L = world.config.L
+    unknown = ((belief & EXPLORED) == 0).reshape(L // stride, stride, L // stride, stride).sum((1, 3))
+    g = (np.arange(L // stride) + 0.5) * stride
+    out = []
+    for comp in ref.frontier_components(ref.frontier_edges(belief)):
+        rc = np.array(comp)
+        r0, c0 = rc.mean(0)
+        U = unknown[(g[:, None] - r0) ** 2 + (g[None, :] - c0) ** 2 <= R * R].sum()
+        C = d[tuple(rc.T)].min() * world.config.cell_size
+        out.append((rc, U * np.exp(-lam * C) if np.isfinite(C) else -1.0, d[tuple(rc.T)]))
+    return out
+
+
+def random_local_maps(rng, L, B):
+    """B local observations: an explored rectangle round the agent (the centre), specks of unknown,
+    scattered obstacles and a wall with a door (the first: a hole 6 cells from the agent); the last
+    map has no frontier at all."""
+    maps = np.zeros((B, 8, L, L), np.uint8)
+    for b in range(B - 1):
+        explored = np.zeros((L, L), np.uint8)
+        r0, c0 = rng.integers(2, L // 2 - 4, 2)
+        explored[r0:r0 + rng.integers(L // 2 - r0 + 4, L - r0), c0:c0 + rng.integers(L // 2 - c0 + 4, L - c0)] = 1
+        explored[rng.random((L, L)) < 0.03] = 0
+        obstacle = (rng.random((L, L)) < 0.003) & (explored > 0)
+        w, gap = rng.integers(4, L - 4), rng.integers(4, L - 12)
+        obstacle[w, :gap] = obstacle[w, gap + 8:] = True              # a wall with an 8-cell door
+        obstacle[L // 2 - 3:L // 2 + 3, L // 2 - 3:L // 2 + 3] = False
+        explored[L // 2 - 3:L // 2 + 3, L // 2 - 3:L // 2 + 3] = 1
+        if b == 0:
+            explored[L // 2 - 8:L // 2 - 5, L // 2 - 1:L // 2 + 2] = 0   # unknown within min_dist_m
+        maps[b, 1], maps[b, 0] = np.maximum(explored, obstacle), obstacle
+    maps[B - 1, 1] = 1
+    return maps
+
+
+def test_nearest_and_utility_frontier_match_numpy():
+    """On random local maps the JAX baselines' goals are the numpy references' (path lengths from
+    the reference planner; a tie within 1e-3 cells may go either way): Nearest Frontier's goal is a
+    cell of a region at least the robot's diameter, nearest by path beyond min_dist_m; Utility
+    Frontier's is the nearest cell of the cluster of the best S. With no frontier both fall back."""
+    from types import SimpleNamespace
+    from lite_jax.explorers import geodesic_from_agent, local_belief, robot_cells
+    L, B = 48, 7
+    world = World(WorldConfig(L=L, M=240))
+    sweeps, R, lam = world.P * 2, 0.6 / world.config.cell_size, 0.5
+    maps = random_local_maps(np.random.default_rng(3), L, B)
+    obs = SimpleNamespace(maps=jnp.asarray(maps), orientation=jnp.zeros(B, jnp.int32))
+    key = jax.random.PRNGKey(0)
+    nf = np.asarray(nearest_frontier(world)(key, obs))
+    uf = np.asarray(utility_frontier(world, sensor_range_m=0.6)(key, obs))
+    found = 0
+    for b in range(B):
+        belief = np.asarray(local_belief(jnp.asarray(maps[b])))
+        d = geodesic_np(belief, world, sweeps)
+        got = np.asarray(geodesic_from_agent(jnp.asarray(belief), world, sweeps))
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(d))
+        np.testing.assert_allclose(got[np.isfinite(d)], d[np.isfinite(d)], rtol=1e-5, atol=1e-3)
+        region, best = nearest_frontier_np(belief, d, robot_cells(world.config), 0.5 / world.config.cell_size)
+        r, c = int(nf[b, 1]), int(nf[b, 0])
+        if region is None:
+            assert b == B - 1
+            continue
+        found += 1
+        assert region[r, c] and abs(d[r, c] - best) <= 1e-3, (b, nf[b], d[r, c], best)
+        clusters = utility_scores_np(belief, d, world, R, lam)
+        assert 0 < len(clusters) <= 64
+        top = max(S for _, S, _ in clusters)
+        r, c = int(uf[b, 1]), int(uf[b, 0])
+        mine = [(S, dd) for rc, S, dd in clusters if ((rc[:, 0] == r) & (rc[:, 1] == c)).any()]
+        assert mine, (b, uf[b])
+        S, dd = mine[0]
+        assert S >= top * (1 - 1e-4) and abs(d[r, c] - dd.min()) <= 1e-3, (b, S, top, d[r, c], dd.min())
+    assert found == B - 1
