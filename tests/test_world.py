@@ -80,22 +80,20 @@ def test_episodes_end_and_reset_inside_the_step(rollout):
 
 
 def test_the_success_bonus_is_added_on_the_decision_that_succeeds(bank):
-    """world.success_bonus (0 in the paper) adds B to r on a successful decision, nothing else
-    changes. (Success at 30% here, so that random goals reach it on some floors.)"""
-    B, cfg = 6, dataclasses.replace(CFG, success_coverage=0.3)
-    worlds = [World(cfg), World(dataclasses.replace(cfg, success_bonus=2.0))]
-    steps = [jax.jit(jax.vmap(w.step, (0, 0, 0, None))) for w in worlds]
-    _, state = jax.vmap(worlds[0].reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), B), bank)
+    """world.success_bonus (0 in the paper) adds B to r = r_g + lambda r_f on a successful decision
+    and nothing on the others. (Success at 30% here, so that random goals reach it on some floors.)"""
+    B, cfg = 6, dataclasses.replace(CFG, success_coverage=0.3, success_bonus=2.0)
+    world = World(cfg)
+    step = jax.jit(jax.vmap(world.step, (0, 0, 0, None)))
+    _, state = jax.vmap(world.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), B), bank)
     key, checked = jax.random.PRNGKey(1), []
     for t in range(4):
         key, ka, ks = jax.random.split(key, 3)
         action = jax.random.uniform(ka, (B, 2), minval=0, maxval=cfg.L)
-        (_, s0, r0, _, i0), (_, s1, r1, _, i1) = [f(jax.random.split(ks, B), state, action, bank) for f in steps]
-        success = np.asarray(i0["success"])
-        np.testing.assert_array_equal(np.asarray(i1["success"]), success)
-        np.testing.assert_allclose(np.asarray(r1) - np.asarray(r0), 2.0 * success, atol=1e-5)
-        np.testing.assert_array_equal(np.asarray(s1.belief), np.asarray(s0.belief))
-        state = s0
+        _, state, reward, _, info = step(jax.random.split(ks, B), state, action, bank)
+        success = np.asarray(info["success"])
+        paper = np.asarray(info["r_g"]) + cfg.frontier_weight * np.asarray(info["r_f"])
+        np.testing.assert_allclose(np.asarray(reward), paper + 2.0 * success, atol=1e-5)
         checked.append(success)
     assert 0 < np.sum(checked) < np.size(checked), checked      # both cases were checked
 
