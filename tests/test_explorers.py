@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from envs import floor as fl
+from envs import reference as ref
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
@@ -68,7 +69,6 @@ def test_frontier_snap_matches_numpy():
     """The snapped goal is the frontier-region cell nearest the policy's goal (numpy: reference
     edges and regions, then a plain nearest-cell search); with no frontier it is left alone."""
     from types import SimpleNamespace
-    from envs import reference as ref
     from lite_jax.explorers import frontier_snap, local_belief
     L = 48
     world = World(WorldConfig(L=L, M=240))
@@ -126,7 +126,6 @@ def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
 # --- numpy references of the frontier baselines' goals ---------------------------------------------
 def geodesic_np(belief, world, sweeps):
     """explorers.geodesic_from_agent in numpy: the coarse field from the local map's centre."""
-    from envs import reference as ref
     c, s = world.config, world.config.plan_stride
     blocked = ref.coarse_blocked((belief & OBSTACLE) > 0, s, world.plan_offsets)
     P, a = c.L // s, c.L // 2 // s
@@ -139,7 +138,6 @@ def geodesic_np(belief, world, sweeps):
 
 def nearest_frontier_np(belief, d, min_cells, min_d):
     """(the frontier-region cells nearest by path beyond min_d, their distance); (None, inf) if none."""
-    from envs import reference as ref
     f = ref.frontier_regions(ref.frontier_edges(belief), min_cells)
     cost = np.where(f & (d >= min_d), d, np.inf)
     return (f if np.isfinite(cost.min()) else None), cost.min()
@@ -149,7 +147,6 @@ def utility_scores_np(belief, d, world, R, lam, stride=4):
     """Each frontier cluster (8-connected edges) with S = U exp(-lam C): U the unknown cells (counted
     on a stride-coarse grid, at its cell centres) within R of the cluster's centroid (of its cells'
     integer indices), C the path length (m) to its nearest cell."""
-    from envs import reference as ref
     L = world.config.L
     unknown = ((belief & EXPLORED) == 0).reshape(L // stride, stride, L // stride, stride).sum((1, 3))
     g = (np.arange(L // stride) + 0.5) * stride

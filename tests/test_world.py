@@ -87,7 +87,7 @@ def test_the_success_bonus_is_added_on_the_decision_that_succeeds(bank):
     step = jax.jit(jax.vmap(world.step, (0, 0, 0, None)))
     _, state = jax.vmap(world.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), B), bank)
     key, checked = jax.random.PRNGKey(1), []
-    for t in range(4):
+    for _ in range(4):
         key, ka, ks = jax.random.split(key, 3)
         action = jax.random.uniform(ka, (B, 2), minval=0, maxval=cfg.L)
         _, state, reward, _, info = step(jax.random.split(ks, B), state, action, bank)
