@@ -66,34 +66,47 @@ def frontier_snap(choose, world):
     return lambda key, obs: jax.vmap(one)(choose(key, obs), obs.maps)
 
 
-def nearest_frontier(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
+def with_fallback(target, L):
+    """``choose(key, obs)`` of a per-observation ``target(maps) -> (goal [2], found)``: a uniform
+    random goal in the local map where no target is found."""
+    def choose(key, obs):
+        goal, found = jax.vmap(target)(obs.maps)
+        keys = jax.random.split(key, obs.orientation.shape[0])
+        return jnp.where(found[:, None], goal, jax.vmap(lambda k: _fallback(k, L))(keys))
+    return choose
+
+
+def nearest_frontier_target(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
     """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``) of
     the frontier regions at least ``min_region_m`` long (default the robot's diameter, as there:
-    a smaller gap cannot be passed, nor a sliver behind a corner seen from it)."""
+    a smaller gap cannot be passed, nor a sliver behind a corner seen from it).
+    ``target(maps) -> (goal, found)``."""
     c = world.config
     L = c.L
     sweeps = sweeps or world.P * 2
     min_d = min_dist_m / c.cell_size
     min_cells = robot_cells(c) if min_region_m is None else math.ceil(min_region_m / c.cell_size)
 
-    def one(key, maps):
+    def target(maps):
         b = local_belief(maps)
         f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
         d = geodesic_from_agent(b, world, sweeps)
         cost = jnp.where(f & (d >= min_d), d, jnp.inf).reshape(-1)
         k = jnp.argmin(cost)
-        return jnp.where(jnp.isfinite(cost[k]), _cell_to_goal(k, L), _fallback(key, L))
-
-    def choose(key, obs):
-        B = obs.orientation.shape[0]
-        return jax.vmap(one)(jax.random.split(key, B), obs.maps)
-    return choose
+        return _cell_to_goal(k, L), jnp.isfinite(cost[k])
+    return target
 
 
-def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
+def nearest_frontier(world, **kw):
+    """Nearest Frontier (``nearest_frontier_target``) as an explorer."""
+    return with_fallback(nearest_frontier_target(world, **kw), world.config.L)
+
+
+def utility_frontier_target(world, lam=None, sensor_range_m=None, sweeps=None):
     """Kulich et al. (2011) style: the frontier cluster f maximising S(f) = U(f) exp(-lambda C(f)),
     U = unknown cells within the sensor's range of the cluster's centroid (what it could reveal),
-    C = geodesic path length (m) to the cluster's nearest cell; the goal is that cell."""
+    C = geodesic path length (m) to the cluster's nearest cell; the goal is that cell.
+    ``target(maps) -> (goal, found)``."""
     c = world.config
     L = c.L
     sweeps = sweeps or world.P * 2
@@ -101,7 +114,7 @@ def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
     R = (sensor_range_m or c.range_m) / c.cell_size
     stride = 4                                           # utility counted on a 4x coarser grid
 
-    def one(key, maps):
+    def target(maps):
         b = local_belief(maps)
         f = frontier.frontier_edges(b)
         lab = frontier.frontier_clusters(f).reshape(-1)
@@ -128,12 +141,13 @@ def utility_frontier(world, lam=None, sensor_range_m=None, sweeps=None):
         # the goal: the best cluster's member nearest by path
         member = jnp.where(lab == best, d, jnp.inf)
         k = jnp.argmin(member)
-        return jnp.where(jnp.max(S) >= 0, _cell_to_goal(k, L), _fallback(key, L))
+        return _cell_to_goal(k, L), jnp.max(S) >= 0
+    return target
 
-    def choose(key, obs):
-        B = obs.orientation.shape[0]
-        return jax.vmap(one)(jax.random.split(key, B), obs.maps)
-    return choose
+
+def utility_frontier(world, **kw):
+    """Utility Frontier (``utility_frontier_target``) as an explorer."""
+    return with_fallback(utility_frontier_target(world, **kw), world.config.L)
 
 
 def rh_nbv(world, n_nodes=32, step_m=1.0, lam=0.5, n_rays=36):
@@ -232,4 +246,6 @@ BASELINES = {
     "rh_nbv": ("RH-NBV", rh_nbv),
     "random_global": ("Random global goals", random_global),
 }
+# name: target(maps) -> (goal, found) of a World: the experts PPO can imitate (ppo.imitate)
+EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": utility_frontier_target}
 TABLE_METHODS = ("random", "nearest_frontier", "utility_frontier", "rh_nbv")   # eval.py's default

@@ -65,6 +65,12 @@ class SquashedNormal:
     entropy = staticmethod(lambda mean, log_std: normal_entropy(log_std))
     goal = staticmethod(goal_from_sample)
 
+    @staticmethod
+    def sample_of_goal(goal, L):
+        """The u whose goal is ``goal`` (cells strictly inside the map): logit(goal / L)."""
+        p = jnp.clip(goal / L, 0.5 / L, 1 - 0.5 / L)
+        return jnp.log(p) - jnp.log1p(-p)
+
 
 def patch_centres(P):
     """(x, y) = (col + 0.5, row + 0.5) / P of the P^2 patches in row-major order: map-side units."""
@@ -103,6 +109,10 @@ class PatchMixture:
     @staticmethod
     def goal(u, L):
         return jnp.clip(u * L, 0.0, L - 1e-3)
+
+    @staticmethod
+    def sample_of_goal(goal, L):
+        return goal / L
 
 
 def goal_distribution(policy):

@@ -30,6 +30,22 @@ class PPOConfig:
     # the return, so finishing a floor forgoes the frontier reward of the frames left. True: the
     # return runs on into the next floor (only the frame budget's end cuts it), so finishing early pays.
     success_continues: bool = False
+    # Imitation (not the paper's; off by default): for the first imitate_frames frames the loss adds
+    # imitate_coef, falling linearly to 0, times the negative log-likelihood of an expert's goal
+    # (lite_jax.explorers.EXPERTS) in the states of the policy's own rollouts (DAgger's, beta = 0),
+    # where the expert finds one.
+    imitate: str = ""
+    imitate_coef: float = 1.0
+    imitate_frames: int = 0
+
+    def __post_init__(self):
+        from lite_jax.explorers import EXPERTS
+        if self.imitate and self.imitate not in EXPERTS:
+            raise ValueError(f"PPOConfig.imitate: unknown expert {self.imitate!r}; valid: '' (none), "
+                             + ", ".join(EXPERTS))
+        if self.imitate and self.imitate_frames <= 0:
+            raise ValueError(f"PPOConfig.imitate_frames: must be > 0 with imitate={self.imitate!r} "
+                             f"(got {self.imitate_frames})")
 
 
 @pytree_dataclass
@@ -96,6 +112,11 @@ def make_update(world, optimiser, cfg, mesh=None):
         first = 0 if axis is None else jax.lax.axis_index(axis) * n_local
         return jax.vmap(jax.random.fold_in, (None, 0))(key, first + jnp.arange(n_local))
 
+    expert = None
+    if cfg.imitate:
+        from lite_jax.explorers import EXPERTS
+        expert = jax.vmap(EXPERTS[cfg.imitate](world))
+
     def rollout(ts, env_params):
         def step(carry, _):
             env_state, obs, key = carry
@@ -111,11 +132,14 @@ def make_update(world, optimiser, cfg, mesh=None):
                       goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
+            if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
+                g, tr["expert_found"] = expert(obs.maps)
+                tr["u_expert"] = dist.sample_of_goal(g, L)
             return (env_state, obs2, key), tr
         (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None, T)
         return env_state, obs, key, traj
 
-    def loss_fn(policy, batch):
+    def loss_fn(policy, batch, imitate_coef):
         head, log_std, value = evaluate(policy, batch["obs"])
         dist = goal_distribution(policy)
         logp = dist.log_prob(head, log_std, batch["u"])
@@ -128,8 +152,13 @@ def make_update(world, optimiser, cfg, mesh=None):
         vf = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (v_clip - batch["ret"]) ** 2).mean()
         ent = dist.entropy(head, log_std).mean()
         total = pg + cfg.vf_coef * vf - cfg.ent_coef * ent
-        return total, dict(policy_loss=pg, value_loss=vf, entropy=ent,
-                           approx_kl=((ratio - 1) - jnp.log(ratio)).mean())
+        aux = dict(policy_loss=pg, value_loss=vf, entropy=ent, approx_kl=((ratio - 1) - jnp.log(ratio)).mean())
+        if expert is not None:
+            found = batch["expert_found"].astype(jnp.float32)
+            nll = -jnp.sum(found * dist.log_prob(head, log_std, batch["u_expert"])) / jnp.maximum(found.sum(), 1.0)
+            total = total + imitate_coef * nll
+            aux.update(imitation_nll=nll)
+        return total, aux
 
     def update(ts, env_params):
         env_state, obs, key, traj = rollout(ts, env_params)
@@ -138,6 +167,13 @@ def make_update(world, optimiser, cfg, mesh=None):
         adv, ret = gae(traj["reward"], traj["value"], cut, last_value, cfg.gamma, cfg.gae_lambda)
         data = dict(obs=traj["obs"], u=traj["u"], logp=traj["logp"], value=traj["value"],
                     adv=adv, ret=ret)   # leaves [T, n_local, ...]
+        imitate_coef = 0.0
+        if expert is not None:
+            if getattr(ts.policy, "global_goal", False):
+                raise ValueError("PPOConfig.imitate: the experts give local-map goals; a global-goal policy "
+                                 "cannot imitate them")
+            data.update(u_expert=traj["u_expert"], expert_found=traj["expert_found"])
+            imitate_coef = cfg.imitate_coef * jnp.clip(1.0 - ts.frames / cfg.imitate_frames, 0.0, 1.0)
 
         def epoch(carry, k):
             policy, opt_state = carry
@@ -149,7 +185,7 @@ def make_update(world, optimiser, cfg, mesh=None):
 
             def minibatch(carry, batch):
                 policy, opt_state = carry
-                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(policy, batch)
+                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(policy, batch, imitate_coef)
                 policy, opt_state = optimiser.update(pmean(grads), opt_state, policy)
                 return (policy, opt_state), aux
             return jax.lax.scan(minibatch, (policy, opt_state), mbs, unroll=unroll)
@@ -161,6 +197,8 @@ def make_update(world, optimiser, cfg, mesh=None):
         done = traj["done"]
         n_done = psum(done.sum())
         metrics = {k: pmean(v.mean()) for k, v in aux.items()}
+        if expert is not None:
+            metrics.update(imitate_coef=imitate_coef, expert_found=pmean(traj["expert_found"].mean()))
         # goal_std: the pre-squash std the rollout's goals were sampled with
         metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist", "goal_std")
                         if k in traj})

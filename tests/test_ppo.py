@@ -49,6 +49,49 @@ def test_ppo_learns_a_tiny_task_with_the_patch_mixture():
     assert np.mean(rewards[-5:]) > np.mean(rewards[:3]) + 0.1, rewards
 
 
+def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
+    """ppo.imitate: the expert's goal's log-likelihood pulls the goals to it against the reward
+    (the bandit pays for its target, the expert always says the corner cell (3, 3)); where the
+    expert finds nothing the update is PPO's alone."""
+    from lite_jax import explorers
+    found = {"corner": True, "nowhere": False}
+    for name, ok in found.items():
+        monkeypatch.setitem(explorers.EXPERTS, name, lambda world, ok=ok: lambda maps: (
+            jnp.array([3.5, 3.5]), jnp.bool_(ok)))
+    env, opt = GoalBandit(), adamw(3e-3, max_grad_norm=1.0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
+
+    def train(iterations, **kw):
+        cfg = PPOConfig(num_envs=32, num_steps=4, epochs=2, minibatches=2, ent_coef=0.0, **kw)
+        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+        update = jax.jit(make_update(env, opt, cfg))
+        for _ in range(iterations):
+            ts, m = update(ts, None)
+        mean, _, _ = jax.vmap(ts.policy)(ts.obs.maps, ts.obs.orientation)
+        return ts, m, jax.nn.sigmoid(mean) * 16
+    _, m, goals = train(20, imitate="corner", imitate_coef=5.0, imitate_frames=10 ** 6)
+    assert float(m["imitate_coef"]) > 4.0 and float(m["expert_found"]) == 1.0
+    assert float(jnp.abs(goals - 3.5).max()) < 1.5, goals          # at the expert's corner, not the targets
+    ts_none, m, _ = train(1, imitate="nowhere", imitate_frames=10 ** 6)
+    assert float(m["imitation_nll"]) == 0.0
+    ts_ppo, _, _ = train(1)
+    for a, b in zip(jax.tree.leaves(ts_none.policy), jax.tree.leaves(ts_ppo.policy)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="PPOConfig.imitate: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
+        PPOConfig(imitate="bogus", imitate_frames=1)
+    with pytest.raises(ValueError, match="PPOConfig.imitate_frames: must be > 0"):
+        PPOConfig(imitate="nearest_frontier")
+
+
+def test_a_goal_distribution_inverts_its_squash():
+    """sample_of_goal: the u of a goal maps back to that goal (the expert's target for imitation)."""
+    from lite_jax.policies import PatchMixture, SquashedNormal
+    goal = jnp.asarray(np.random.default_rng(0).uniform(0.5, 239.5, (64, 2)), jnp.float32)
+    for dist in (SquashedNormal, PatchMixture):
+        np.testing.assert_allclose(np.asarray(dist.goal(dist.sample_of_goal(goal, 240), 240)),
+                                   np.asarray(goal), rtol=0, atol=2e-3)
+
+
 def gae_numpy(reward, value, cut, last_value, gamma, lam):
     adv, a, nxt = np.zeros_like(reward), 0.0, last_value
     for t in reversed(range(len(reward))):
