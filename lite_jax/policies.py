@@ -112,6 +112,7 @@ class PatchMixture:
 
     @staticmethod
     def sample_of_goal(goal, L):
+        """The u whose goal is ``goal``: goal / L (map sides)."""
         return goal / L
 
 

@@ -173,9 +173,12 @@ TINY = ["world.L=48", "world.M=240", "world.episode_frames=100", "world.n_rays=3
 
 
 def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+    """Also with Nearest Frontier imitated over the three iterations (100 frames each): the resumed
+    run continues the imitation coefficient's schedule, which follows the frames done."""
     import train
     full, part = str(tmp_path / "full"), str(tmp_path / "part")
-    no_check = ["train.eval_floors=0"]   # the final comparison is not what is tested here
+    no_check = ["train.eval_floors=0",   # the final comparison is not what is tested here
+                "ppo.imitate=nearest_frontier", "ppo.imitate_frames=300"]
     train.main(["--run-dir", full] + TINY + no_check + ["train.iterations=3"])
     train.main(["--run-dir", part] + TINY + no_check + ["train.iterations=2"])   # "killed" after 2
     train.main(["--resume", part, "train.iterations=3", "train.eval_floors=2"])
@@ -186,8 +189,10 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     b, _ = checkpoint.load(part + "/state.npz", checkpoint_like(full))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         assert np.array_equal(np.asarray(x), np.asarray(y))
-    lines = open(part + "/metrics.jsonl").read().splitlines()
-    assert [int(json.loads(l)["iteration"]) for l in lines] == [1, 2, 3]
+    lines = [json.loads(l) for l in open(part + "/metrics.jsonl").read().splitlines()]
+    assert [int(m["iteration"]) for m in lines] == [1, 2, 3]
+    np.testing.assert_allclose([m["imitate_coef"] for m in lines], [1, 2 / 3, 1 / 3], rtol=1e-6)
+    assert all(np.isfinite(m["imitation_nll"]) and 0 <= m["expert_found"] <= 1 for m in lines)
 
 
 def test_annealed_goal_std_is_followed_not_learned(tmp_path):
