@@ -18,11 +18,13 @@ from tests.helpers import GoalBandit
 
 
 def learn_goal_bandit(policy, iterations, L=16):
-    """PPO on the GoalBandit at L: the mean reward of every iteration, and the final state."""
+    """PPO on the GoalBandit at L: the mean reward of every iteration, and the final state. Two
+    epochs of two minibatches: on CPU the update's loops are unrolled, so its compile grows with
+    epochs x minibatches."""
     env = GoalBandit()
     env.config = dataclasses.replace(env.config, L=L)
-    cfg = PPOConfig(num_envs=64, num_steps=4, epochs=4, minibatches=4, ent_coef=0.0)
-    opt = adamw(1e-3, max_grad_norm=1.0)
+    cfg = PPOConfig(num_envs=64, num_steps=4, epochs=2, minibatches=2, ent_coef=0.0)
+    opt = adamw(3e-3, max_grad_norm=1.0)
     ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
     update = jax.jit(make_update(env, opt, cfg))
     rewards = []
@@ -62,7 +64,7 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
     policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
 
     def train(iterations, **kw):
-        cfg = PPOConfig(num_envs=32, num_steps=4, epochs=2, minibatches=2, ent_coef=0.0, **kw)
+        cfg = PPOConfig(**{**dict(num_envs=32, num_steps=4, epochs=2, minibatches=2, ent_coef=0.0), **kw})
         ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
         update = jax.jit(make_update(env, opt, cfg))
         for _ in range(iterations):
@@ -72,9 +74,10 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
     _, m, goals = train(20, imitate="corner", imitate_coef=5.0, imitate_frames=10 ** 6)
     assert float(m["imitate_coef"]) > 4.0 and float(m["expert_found"]) == 1.0
     assert float(jnp.abs(goals - 3.5).max()) < 1.5, goals          # at the expert's corner, not the targets
-    ts_none, m, _ = train(1, imitate="nowhere", imitate_frames=10 ** 6)
+    one = dict(epochs=1, minibatches=1)   # one minibatch step is enough to compare the updates
+    ts_none, m, _ = train(1, imitate="nowhere", imitate_frames=10 ** 6, **one)
     assert float(m["imitation_nll"]) == 0.0
-    ts_ppo, _, _ = train(1)
+    ts_ppo, _, _ = train(1, **one)
     for a, b in zip(jax.tree.leaves(ts_none.policy), jax.tree.leaves(ts_ppo.policy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="PPOConfig.imitate: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
