@@ -173,7 +173,7 @@ def make_update(world, optimiser, cfg, mesh=None):
                 raise ValueError("PPOConfig.imitate: the experts give local-map goals; a global-goal policy "
                                  "cannot imitate them")
             data.update(u_expert=traj["u_expert"], expert_found=traj["expert_found"])
-            imitate_coef = cfg.imitate_coef * jnp.clip(1.0 - ts.frames / cfg.imitate_frames, 0.0, 1.0)
+            imitate_coef = cfg.imitate_coef * jnp.clip(1.0 - ts.frames / float(cfg.imitate_frames), 0.0, 1.0)
 
         def epoch(carry, k):
             policy, opt_state = carry

@@ -71,8 +71,9 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
             ts, m = update(ts, None)
         mean, _, _ = jax.vmap(ts.policy)(ts.obs.maps, ts.obs.orientation)
         return ts, m, jax.nn.sigmoid(mean) * 16
-    _, m, goals = train(20, imitate="corner", imitate_coef=5.0, imitate_frames=10 ** 6)
-    assert float(m["imitate_coef"]) > 4.0 and float(m["expert_found"]) == 1.0
+    # a schedule longer than any run (past int32: the coefficient stays at imitate_coef)
+    _, m, goals = train(20, imitate="corner", imitate_coef=5.0, imitate_frames=10 ** 12)
+    assert float(m["imitate_coef"]) == pytest.approx(5.0) and float(m["expert_found"]) == 1.0
     assert float(jnp.abs(goals - 3.5).max()) < 1.5, goals          # at the expert's corner, not the targets
     one = dict(epochs=1, minibatches=1)   # one minibatch step is enough to compare the updates
     ts_none, m, _ = train(1, imitate="nowhere", imitate_frames=10 ** 6, **one)
