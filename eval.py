@@ -48,7 +48,7 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
-from lite_jax.explorers import BASELINES, TABLE_METHODS
+from lite_jax.explorers import BASELINES, EXPERTS, TABLE_METHODS
 from lite_jax.rollout import learned_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
@@ -172,27 +172,29 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def compile_episodes(world, params, choose, n_record, mesh=None):
-    """record_episodes of one explorer on every floor of ``params``, compiled: (key, params) ->
-    results. With a ``mesh`` the floors (the env axis) are split over its "data" devices and XLA
+def compile_episodes(world, params, choose, n_record, mesh=None, expert=None):
+    """record_episodes of one explorer on every floor of ``params`` (with the goal trace against
+    ``expert``, a target of ``explorers.EXPERTS``), compiled: (key, params) -> results. With a
+    ``mesh`` the floors (the env axis) are split over its "data" devices and XLA
     partitions the episode batch (every op is per env), parameters replicated."""
     ids = jnp.arange(params.num_floors)
     if mesh is not None:
         if params.num_floors % mesh.devices.size:
             fail(f"--floors {params.num_floors} do not split over {mesh.devices.size} devices")
         ids = jax.device_put(ids, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
-    run = jax.jit(lambda k, p, i: record_episodes(world, p, choose, k, i, n_record)) \
+    run = jax.jit(lambda k, p, i: record_episodes(world, p, choose, k, i, n_record, expert)) \
         .lower(jax.random.PRNGKey(0), params, ids).compile()
     return lambda k, p: run(k, p, ids)
 
 
-def sweep(methods, datasets, seeds, n_video=0, mesh=None):
+def sweep(methods, datasets, seeds, n_video=0, mesh=None, trace=None):
     """Every method on every data set and seed. ``methods``: [(label, world -> choose)].
 
     Returns the table rows, the mean curves {dataset: {method: {frames, CR, CA}}}, the speed of
-    each (method, data set) and the recorded episodes [(label, dataset, floor, cells, snaps, ends)].
+    each (method, data set), the recorded episodes [(label, dataset, floor, cells, snaps, ends)]
+    and, with ``trace`` (an ``explorers.EXPERTS`` name), the goal trace's rows.
     """
-    rows, curves, speed, videos = [], {}, [], []
+    rows, curves, speed, videos, traces = [], {}, [], [], []
     bar = Progress(len(methods) * len(datasets) * len(seeds))
     for ds in datasets:
         c, F = ds.world.config, ds.params.num_floors
@@ -200,7 +202,8 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None):
         for label, make in methods:
             bar.show(f"{label} {ds.name} compiling")
             t0 = time.perf_counter()
-            run = compile_episodes(ds.world, ds.params, make(ds.world), n_rec, mesh)
+            expert = EXPERTS[trace](ds.world) if trace else None
+            run = compile_episodes(ds.world, ds.params, make(ds.world), n_rec, mesh, expert)
             compile_s, seconds, per_seed = time.perf_counter() - t0, 0.0, []
             for i, seed in enumerate(seeds):
                 t0 = time.perf_counter()
@@ -221,11 +224,13 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None):
             curves.setdefault(ds.name, {})[label] = {
                 "frames": ((np.arange(c.decisions_per_episode) + 1) * c.frames_per_goal).tolist(),
                 "CR": cur["coverage_ratio"].mean(1).tolist(), "CA": cur["coverage_area"].mean(1).tolist()}
+            if trace:
+                traces.append(report.summarize_goal_trace(label, ds.name, trace, cur))
             speed.append({"method": label, "dataset": ds.name, "batch": F, "episodes": F * len(seeds),
                           "compile_s": compile_s, "seconds": seconds,
                           "episodes_per_s": F * len(seeds) / seconds})
     bar.close()
-    return rows, curves, speed, videos
+    return rows, curves, speed, videos, traces
 
 
 def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
@@ -391,6 +396,9 @@ def main(argv=None):
     ap.add_argument("--snap", action="store_true",
                     help="learned policies' goals move to the nearest frontier region of the local map "
                     "(a post-process, not the paper's LITE-2D)")
+    ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
+                    help="also compare every method's goals with EXPERT's on the method's own observations "
+                         f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch of floors over this many devices (0: all)")
     mf = ap.add_argument_group("multi-floor (Table III)")
@@ -445,6 +453,8 @@ def main(argv=None):
     if (a.meshes or a.up != "auto") and not a.multi_floor:
         fail("--meshes and --up are --multi-floor options")
     if a.multi_floor:
+        if a.goal_trace:
+            fail("--goal-trace is not used with --multi-floor")
         return multi_floor(a, argv, methods, checkpoints, over, seeds, t_start)
     datasets = [load_dataset(n, a, checkpoints) for n in ds_names]
     for ds in datasets:
@@ -458,7 +468,7 @@ def main(argv=None):
         if a.devices > len(devs):
             fail(f"--devices {a.devices}: only {len(devs)} present")
         mesh = jax.sharding.Mesh(np.array(devs[:a.devices or len(devs)]), ("data",))
-    rows, curves, speed, videos = sweep(methods, datasets, seeds, a.video, mesh)
+    rows, curves, speed, videos, traces = sweep(methods, datasets, seeds, a.video, mesh, a.goal_trace)
 
     out = a.out or os.path.join("runs", "eval-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     table = report.markdown(rows)
@@ -469,6 +479,9 @@ def main(argv=None):
         if a.table2 or n_lite >= 2 else None
     if table2:
         report.write_text(os.path.join(out, "table2.md"), table2)
+    trace_md = report.markdown_goal_trace(traces) if traces else None
+    if trace_md:
+        report.write_text(os.path.join(out, "goal_trace.md"), trace_md)
     for label, dataset, j, cells, snaps, ends in videos:
         fpg = next(ds.world.config.frames_per_goal for ds in datasets if ds.name == dataset)
         frames = report.episode_video(cells, snaps, ends, f"{label} on {dataset}, floor {j}", fpg)
@@ -478,7 +491,8 @@ def main(argv=None):
         "argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(), "commit": commit(),
         "datasets": {ds.name: {"floors": ds.params.num_floors, "source": ds.source,
                                "world": dataclasses.asdict(ds.world.config)} for ds in datasets},
-        "seeds": seeds, "rows": rows, "curves": curves, "speed": speed, "wall_s": wall}
+        "seeds": seeds, "rows": rows, "curves": curves, "speed": speed, "wall_s": wall,
+        **({"goal_trace": traces} if traces else {})}
     report.write_json(os.path.join(out, "results.json"), results)
     if a.rows:
         date, sha, mach = datetime.date.today().isoformat(), commit(), machine()
@@ -493,6 +507,8 @@ def main(argv=None):
     print(table, end="")
     if table2:
         print("\nTable II (ablations)\n" + table2, end="")
+    if trace_md:
+        print(f"\nGoal trace against {a.goal_trace} (cells, median (quartiles))\n" + trace_md, end="")
     print(f"{sum(s['episodes'] for s in speed)} episodes in {wall:.0f} s "
           f"(compile {sum(s['compile_s'] for s in speed):.0f} s); wrote {out}/")
     return results

@@ -50,10 +50,9 @@ def robot_cells(c):
     return math.ceil(2 * c.agent_radius / c.cell_size)
 
 
-def frontier_snap(choose, world):
-    """``choose`` with each goal moved to the nearest (straight-line) cell of a frontier region at
-    least the robot's diameter in the local map; a goal stays where there is none. Not the paper's
-    LITE-2D: a post-process measured in RESULTS.md (the learned goals land metres from a frontier)."""
+def frontier_cell(world):
+    """``(goal [2], maps) -> (cell [2], found)``: the nearest (straight-line) cell centre of a
+    frontier region at least the robot's diameter in the local map; ``goal`` where there is none."""
     L, min_cells = world.config.L, robot_cells(world.config)
     r, c = jnp.meshgrid(jnp.arange(L), jnp.arange(L), indexing="ij")
 
@@ -61,9 +60,17 @@ def frontier_snap(choose, world):
         f = frontier.frontier_regions(frontier.frontier_edges(local_belief(maps)), min_cells)
         d = jnp.where(f, (c + 0.5 - goal[0]) ** 2 + (r + 0.5 - goal[1]) ** 2, jnp.inf).reshape(-1)
         k = jnp.argmin(d)
-        return jnp.where(jnp.isfinite(d[k]), _cell_to_goal(k, L), goal)
+        found = jnp.isfinite(d[k])
+        return jnp.where(found, _cell_to_goal(k, L), goal), found
+    return one
 
-    return lambda key, obs: jax.vmap(one)(choose(key, obs), obs.maps)
+
+def frontier_snap(choose, world):
+    """``choose`` with each goal moved to its ``frontier_cell`` (a goal stays where there is no
+    frontier). Not the paper's LITE-2D: a post-process measured in RESULTS.md (the learned goals
+    land metres from a frontier)."""
+    cell = frontier_cell(world)
+    return lambda key, obs: jax.vmap(cell)(choose(key, obs), obs.maps)[0]
 
 
 def with_fallback(target, L):

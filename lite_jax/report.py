@@ -65,6 +65,35 @@ def markdown(rows, std=True):
     return "\n".join(lines) + "\n"
 
 
+def summarize_goal_trace(method, dataset, expert, trace):
+    """Where a method's goals go against an expert's on the method's own observations
+    (``rollout.record_episodes``' goal trace, {name: [T, B]} NaN where not counted): the
+    quartiles of each distance in cells, and the share of goals within 10 cells (0.5 m) of the
+    expert's."""
+    gap = np.asarray(trace["expert_gap"], np.float64)
+    row = {"method": method, "dataset": dataset, "expert": expert,
+           "decisions": int(np.isfinite(np.asarray(trace["goal_range"])).sum()),
+           "compared": int(np.isfinite(gap).sum()),
+           "within_10": float(np.mean(gap[np.isfinite(gap)] < 10)) if np.isfinite(gap).any() else float("nan")}
+    for name in ("expert_gap", "frontier_gap", "goal_range", "expert_range"):
+        v = np.asarray(trace[name], np.float64)
+        v = v[np.isfinite(v)]
+        row[name] = np.percentile(v, [25, 50, 75]).tolist() if v.size else [float("nan")] * 3
+    return row
+
+
+def markdown_goal_trace(rows):
+    """The goal trace's rows: medians (quartiles) in cells."""
+    q = lambda v: f"{v[1]:.1f} ({v[0]:.1f}-{v[2]:.1f})"
+    lines = ["| Method | data set | decisions | to the expert's goal | within 10 cells | to a frontier "
+             "| from the agent | expert's from the agent |", "|" + "---|" * 8]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['dataset']} | {r['compared']}/{r['decisions']} | {q(r['expert_gap'])} "
+                     f"| {r['within_10']:.2f} | {q(r['frontier_gap'])} | {q(r['goal_range'])} "
+                     f"| {q(r['expert_range'])} |")
+    return "\n".join(lines) + "\n"
+
+
 CSV_FIELDS = ["method", "dataset", "episodes"] + [k for m in METRICS for k in (m, m + "_std")]
 
 

@@ -13,11 +13,18 @@ def run_episodes(world, env_params, choose_goal, key, floor_ids):
     return jax.tree.map(lambda x: x[-1], curves), curves["coverage_ratio"]
 
 
-def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
+def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0, expert=None):
     """``run_episodes`` keeping every decision: each env's metrics after every decision
     ({name: [T, B]}, frozen once its episode has ended) and, for the first ``n_record`` envs, the
     belief, pose, global goal and path length at the reset and after every decision
     ({name: [T + 1, n, ...]}).
+
+    The goal trace: with an ``expert`` (``explorers.EXPERTS``, ``target(maps) -> (goal, found)``)
+    the metrics also hold, for every decision [T, B] (NaN once the episode has ended), the cells
+    from the chosen goal to the expert's on the same observation (``expert_gap``; NaN where the
+    expert finds no target), to the nearest cell of a frontier region (``frontier_gap``,
+    ``explorers.frontier_cell``; NaN where there is none) and from the agent (``goal_range``,
+    ``expert_range``).
 
     The world steps with its own episode end switched off, so that the state after the last
     decision is kept instead of being reset; an episode ends where the world's would (success or
@@ -35,16 +42,26 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0):
         return {"belief": state.belief[:n_record], "pose": state.pose[:n_record],
                 "goal": state.goal[:n_record], "path_length": state.path_length[:n_record]}
 
+    def goal_trace(obs, goal, finished):
+        from lite_jax.explorers import frontier_cell
+        target, found = jax.vmap(expert)(obs.maps)
+        cell, on = jax.vmap(frontier_cell(world))(goal, obs.maps)
+        gap = lambda a, b, ok: jnp.where(ok & ~finished, jnp.linalg.norm(a - b, axis=-1), jnp.nan)
+        centre = jnp.full(2, c.L / 2)
+        return {"expert_gap": gap(goal, target, found), "frontier_gap": gap(goal, cell, on),
+                "goal_range": gap(goal, centre, True), "expert_range": gap(target, centre, found)}
+
     def body(carry, k):
         obs, state, finished, last = carry
         k_goal, k_env = jax.random.split(k)
         goal = choose_goal(k_goal, obs)
+        trace = goal_trace(obs, goal, finished) if expert is not None else {}
         obs, state, _, _, info = jax.vmap(endless.step, (0, 0, 0, None))(
             jax.random.split(k_env, B), state, goal, env_params)
         info = dict(info, success=info["coverage_ratio"] > c.success_coverage)
         last = jax.tree.map(lambda old, new: jnp.where(finished, old, new), last, info)
         done = info["success"] | (info["frames"] >= c.episode_frames)
-        return (obs, state, finished | done, last), (last, snapshot(state))
+        return (obs, state, finished | done, last), (dict(last, **trace), snapshot(state))
 
     first = snapshot(state)
     info0 = jax.eval_shape(lambda: jax.vmap(endless.step, (0, 0, 0, None))(

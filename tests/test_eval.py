@@ -35,11 +35,13 @@ def rooms():
 
 @pytest.fixture(scope="module")
 def tiny_sweep():
-    """Every baseline on two small rooms (the whole room fits the local map), both recorded."""
+    """Every baseline on two small rooms (the whole room fits the local map), both recorded, with
+    the goal trace against Nearest Frontier."""
     world = World(TINY)
     ds = ev.Dataset("rooms", world, rooms(), "hand-built")
-    rows, curves, speed, videos = ev.sweep(list(ev.BASELINES.values()), [ds], [0], n_video=2)
-    return SimpleNamespace(world=world, rows=rows, curves=curves, speed=speed, videos=videos)
+    rows, curves, speed, videos, traces = ev.sweep(list(ev.BASELINES.values()), [ds], [0], n_video=2,
+                                                   trace="nearest_frontier")
+    return SimpleNamespace(world=world, rows=rows, curves=curves, speed=speed, videos=videos, traces=traces)
 
 
 def hand_metrics(cells, snaps, ends, cfg):
@@ -85,6 +87,23 @@ def test_metrics_equal_hand_counts(tiny_sweep):
         assert np.all(np.diff(cur["CR"]) >= -1e-7)
         np.testing.assert_allclose([cur["CR"][-1], cur["CA"][-1]], [r["CR"], r["CA"]], rtol=1e-5)
     assert all(s["episodes_per_s"] > 0 and s["compile_s"] > 0 for s in t.speed)
+
+
+def test_goal_trace_against_nearest_frontier(tiny_sweep):
+    """Nearest Frontier's own goals are the expert's, on frontier cells; random goals are not. Every
+    decision of every episode until its end is counted (frozen metrics are not)."""
+    by = {r["method"]: r for r in tiny_sweep.traces}
+    assert set(by) == {label for label, _ in ev.BASELINES.values()}
+    nf, rnd = by["Nearest Frontier"], by["Random goals"]
+    for r in by.values():
+        assert r["expert"] == "nearest_frontier" and 0 < r["compared"] <= r["decisions"] <= 2 * 4
+        assert r["expert_range"][0] >= 8          # min_dist_m = 0.5 m, geodesic on the coarse grid
+    assert nf["expert_gap"] == [0.0, 0.0, 0.0] and nf["within_10"] == 1.0 and nf["frontier_gap"][1] == 0.0
+    assert rnd["expert_gap"][1] > 10 and rnd["within_10"] < 1.0 and rnd["frontier_gap"][1] > 0.0
+    for label, r in by.items():                         # the recorded episodes' decisions until their ends
+        assert r["decisions"] == sum(e[-1] for e in tiny_sweep.videos if e[0] == label), label
+    md = report.markdown_goal_trace(tiny_sweep.traces).splitlines()
+    assert md[0].startswith("| Method | data set | decisions |") and len(md) == 2 + len(by)
 
 
 def test_recorded_episodes_end_where_the_worlds_do():
@@ -186,16 +205,20 @@ def test_cli_writes_every_output(tmp_path):
     write_ros_map(maps, "b", 40, 30)
     res = ev.main(["--datasets", str(maps), "--methods", "random,nearest_frontier", "--floors", "2",
                    "--map-M", "96", "--set", "L=48", "--set", "episode_frames=50", "--seeds", "0,1",
-                   "--out", str(out), "--rows", str(bench)])
+                   "--out", str(out), "--rows", str(bench), "--goal-trace", "nearest_frontier"])
     name = "/".join(maps.parts[-2:])
     assert [(r["method"], r["dataset"], r["episodes"]) for r in res["rows"]] == \
         [("Random goals", name, 4), ("Nearest Frontier", name, 4)]
     assert res["datasets"][name]["world"]["L"] == 48 and res["datasets"][name]["floors"] == 2
     files = {p.name for p in out.iterdir()}
     slug = ev.slug(name)
-    assert files == {"table.md", "table.csv", "results.json", "figure3.png",
+    assert files == {"table.md", "table.csv", "results.json", "figure3.png", "goal_trace.md",
                      f"video-random-goals-{slug}-0.gif", f"video-nearest-frontier-{slug}-0.gif"}
-    assert json.loads((out / "results.json").read_text())["rows"] == res["rows"]
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["rows"] == res["rows"] and saved["goal_trace"] == res["goal_trace"]
+    assert [(r["method"], r["expert"]) for r in res["goal_trace"]] == \
+        [("Random goals", "nearest_frontier"), ("Nearest Frontier", "nearest_frontier")]
+    assert "| Nearest Frontier | " + name + " |" in (out / "goal_trace.md").read_text()
     with open(out / "table.csv") as f:
         assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
     md = (out / "table.md").read_text()
@@ -221,6 +244,8 @@ def test_cli_errors_are_clear(tmp_path):
         ev.main(["--set", "bogus=1", "--floors", "1"])
     with pytest.raises(SystemExit, match="--table2 needs LITE-2D checkpoints"):
         ev.main(["--table2", "--methods", "random"])
+    with pytest.raises(SystemExit, match="--goal-trace is not used with --multi-floor"):
+        ev.main(["--multi-floor", "--goal-trace", "nearest_frontier", "--methods", "random"])
     with pytest.raises(SystemExit, match="--goal-std-scale -0.5: expected a finite number >= 0"):
         ev.main(["--goal-std-scale", "-0.5", "--methods", "random"])
 
