@@ -37,6 +37,9 @@ class PPOConfig:
     imitate: str = ""
     imitate_coef: float = 1.0
     imitate_frames: int = 0
+    # Frontier snap in training (not the paper's; off by default): each sampled goal moves to the
+    # nearest frontier region (explorers.frontier_snap) before the world takes it; evaluate with --snap.
+    snap: bool = False
 
     def __post_init__(self):
         from lite_jax.explorers import EXPERTS
@@ -117,6 +120,11 @@ def make_update(world, optimiser, cfg, mesh=None):
         from lite_jax.explorers import EXPERTS
         expert = jax.vmap(EXPERTS[cfg.imitate](world))
 
+    snap = None
+    if cfg.snap:
+        from lite_jax.explorers import frontier_cell
+        snap = jax.vmap(frontier_cell(world))
+
     def rollout(ts, env_params):
         def step(carry, _):
             env_state, obs, key = carry
@@ -126,6 +134,8 @@ def make_update(world, optimiser, cfg, mesh=None):
             u = jax.vmap(dist.sample)(env_keys(k_act), head, log_std)
             logp = dist.log_prob(head, log_std, u)
             goal = goal_action(ts.policy, u, obs, world.config)
+            if snap is not None:
+                goal = snap(goal, obs.maps)[0]
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],

@@ -87,6 +87,28 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
         PPOConfig(imitate="nearest_frontier")
 
 
+@dataclasses.dataclass(frozen=True)
+class _SnapCfg:       # the GoalBandit's, with a robot one cell across (its lone target cell is a frontier region)
+    L: int = 16
+    M: int = 16
+    frames_per_goal: int = 1
+    agent_radius: float = 0.02
+    cell_size: float = 0.05
+
+
+def test_snap_hands_the_world_the_nearest_frontier_cell():
+    """ppo.snap: every sampled goal reaches the world moved onto the nearest frontier region, here
+    the bandit's target cell, so every reward is 0 from the first rollout (about -0.52 without)."""
+    env, opt = GoalBandit(), adamw(3e-3)
+    env.config = _SnapCfg()
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
+    for snap in (True, False):
+        cfg = PPOConfig(num_envs=32, num_steps=2, epochs=1, minibatches=1, snap=snap)
+        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+        _, m = jax.jit(make_update(env, opt, cfg))(ts, None)
+        assert (float(m["reward"]) == 0.0) == snap, (snap, float(m["reward"]))
+
+
 def test_a_goal_distribution_inverts_its_squash():
     """sample_of_goal: the u of a goal maps back to that goal (the expert's target for imitation)."""
     from lite_jax.policies import PatchMixture, SquashedNormal
