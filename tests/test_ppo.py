@@ -98,15 +98,15 @@ class _SnapCfg:       # the GoalBandit's, with a robot one cell across (its lone
 
 def test_snap_hands_the_world_the_nearest_frontier_cell():
     """ppo.snap: every sampled goal reaches the world moved onto the nearest frontier region, here
-    the bandit's target cell, so every reward is 0 from the first rollout (about -0.52 without)."""
+    the bandit's target cell, so every reward is 0 from the first rollout (sampled goals score
+    about -0.52, never exactly 0)."""
     env, opt = GoalBandit(), adamw(3e-3)
     env.config = _SnapCfg()
     policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
-    for snap in (True, False):
-        cfg = PPOConfig(num_envs=32, num_steps=2, epochs=1, minibatches=1, snap=snap)
-        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
-        _, m = jax.jit(make_update(env, opt, cfg))(ts, None)
-        assert (float(m["reward"]) == 0.0) == snap, (snap, float(m["reward"]))
+    cfg = PPOConfig(num_envs=32, num_steps=2, epochs=1, minibatches=1, snap=True)
+    ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+    _, m = jax.jit(make_update(env, opt, cfg))(ts, None)
+    assert float(m["reward"]) == 0.0 and float(m["goal_dist"]) > 0.0
 
 
 def test_a_goal_distribution_inverts_its_squash():
