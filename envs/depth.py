@@ -14,11 +14,19 @@ sensor: 1 wall, 2 floor, 3 stair (``envs.building`` geom groups + 1), 0 nothing.
 ``SceneArrays`` and poses) with one shared mjx Model (every building padded to the same geom
 count). ``mjx.ray`` tests every geom per ray (no acceleration structure): cost ~ H x W x geoms.
 """
+import contextlib
+import io
 import math
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()) as _said:   # mjx prints that Warp (its GPU backend,
+    from mujoco import mjx                                 # not used here: mjx.ray) is missing
+_rest = [line for line in _said.getvalue().splitlines() if not line.startswith(
+    ("Failed to import warp:", "Failed to import mujoco_warp:"))]
+if _rest:
+    print("\n".join(_rest))
 
 CAMERA_HEIGHT = 0.88   # m above the ground (a quadruped's / Habitat agent's camera)
 # Down-tilt of the simulator's camera. Level, the image's lowest ray (33.4 deg down at 64 x 80 and a
