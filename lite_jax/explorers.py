@@ -65,12 +65,18 @@ def frontier_cell(world):
     return one
 
 
+def snap_goals(world):
+    """``(goals [B, 2], maps [B, 8, L, L]) -> goals``, each moved to its ``frontier_cell`` (a goal
+    stays where there is no frontier): eval.py's ``--snap`` and ``ppo.snap``."""
+    cell = jax.vmap(frontier_cell(world))
+    return lambda goals, maps: cell(goals, maps)[0]
+
+
 def frontier_snap(choose, world):
-    """``choose`` with each goal moved to its ``frontier_cell`` (a goal stays where there is no
-    frontier). Not the paper's LITE-2D: a post-process measured in RESULTS.md (the learned goals
-    land metres from a frontier)."""
-    cell = frontier_cell(world)
-    return lambda key, obs: jax.vmap(cell)(choose(key, obs), obs.maps)[0]
+    """``choose`` through ``snap_goals``. Not the paper's LITE-2D: a post-process measured in
+    RESULTS.md (the learned goals land metres from a frontier)."""
+    snap = snap_goals(world)
+    return lambda key, obs: snap(choose(key, obs), obs.maps)
 
 
 def with_fallback(target, L):

@@ -38,7 +38,7 @@ class PPOConfig:
     imitate_coef: float = 1.0
     imitate_frames: int = 0
     # Frontier snap in training (not the paper's; off by default): each sampled goal moves to the
-    # nearest frontier region (explorers.frontier_snap) before the world takes it; evaluate with --snap.
+    # nearest frontier region (explorers.snap_goals) before the world takes it; evaluate with --snap.
     snap: bool = False
 
     def __post_init__(self):
@@ -122,8 +122,8 @@ def make_update(world, optimiser, cfg, mesh=None):
 
     snap = None
     if cfg.snap:
-        from lite_jax.explorers import frontier_cell
-        snap = jax.vmap(frontier_cell(world))
+        from lite_jax.explorers import snap_goals
+        snap = snap_goals(world)
 
     def rollout(ts, env_params):
         def step(carry, _):
@@ -135,7 +135,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             logp = dist.log_prob(head, log_std, u)
             goal = goal_action(ts.policy, u, obs, world.config)
             if snap is not None:
-                goal = snap(goal, obs.maps)[0]
+                goal = snap(goal, obs.maps)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
