@@ -240,6 +240,13 @@ def _random(world):
     return random_goals(world.config.L)
 
 
+def random_frontier(world):
+    """Uniform random goals through ``snap_goals``: a random frontier region's cell, each likelier
+    the more of the local map lies nearest it. The control of ``eval.py --snap`` (what the snap
+    gives without a policy)."""
+    return frontier_snap(_random(world), world)
+
+
 def random_global(world):
     """Uniform random goals anywhere in the global M x M map, written in the local frame (beyond
     the local map where they fall outside it): the untrained control of ``lite2d_global``."""
@@ -258,6 +265,7 @@ BASELINES = {
     "utility_frontier": ("Utility Frontier", utility_frontier),
     "rh_nbv": ("RH-NBV", rh_nbv),
     "random_global": ("Random global goals", random_global),
+    "random_frontier": ("Random frontier", random_frontier),
 }
 # name: target(maps) -> (goal, found) of a World: the experts PPO can imitate (ppo.imitate)
 EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": utility_frontier_target}

@@ -8,7 +8,7 @@ from envs import floor as fl
 from envs import reference as ref
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
-from lite_jax.explorers import nearest_frontier, rh_nbv, utility_frontier
+from lite_jax.explorers import nearest_frontier, random_frontier, rh_nbv, utility_frontier
 from lite_jax.rollout import random_goals, run_episodes
 
 
@@ -19,7 +19,7 @@ def corridor_floor():
     return fl.make_floor(occ, np.zeros_like(occ), (15, 8), M=240)
 
 
-@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv])
+@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv, random_frontier])
 def test_frontier_baselines_finish_a_corridor(make):
     world = World(WorldConfig(L=120, M=240, episode_frames=400, success_coverage=1.0))
     params = EnvParams.from_floors(fl.stack_floors([corridor_floor()] * 2))
