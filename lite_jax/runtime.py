@@ -166,7 +166,7 @@ class Explorer:
     def reset(self, origin=None):
         """A new exploration (a new building): empty maps, the FSM in ExploringFloor."""
         self.origin = self.origin0 if origin is None else np.asarray(origin, np.float32)
-        self.state, self.last, self.pose, self.shape = None, None, None, None
+        self.state, self.last, self.pose, self.shape, self.good_k = None, None, None, None, None
         self.frame, self.applied, self.index, self.decisions = 0, 0, None, 0
 
     def step(self, depth, intrinsics, pose, rgb=None, labels=None, frame_index=None):
@@ -244,9 +244,12 @@ class Explorer:
         if self.shape is not None and d.shape != self.shape and depth is not None:
             events.append(f"depth image size changed {self.shape} -> {d.shape}")
         self.shape = d.shape
-        if k is None:
+        if k is None:   # nothing mapped; the last good intrinsics keep the compiled frame program
             d = np.full(d.shape, np.nan, np.float32)
-            k = np.array([1.0, 1.0, (d.shape[1] - 1) / 2, (d.shape[0] - 1) / 2])
+            k = self.good_k[0] if self.good_k is not None and self.good_k[1] == d.shape else \
+                np.array([1.0, 1.0, (d.shape[1] - 1) / 2, (d.shape[0] - 1) / 2])
+        else:
+            self.good_k = (k, d.shape)
         return d, self._stair_labels(d, k, labels, rgb, pose, events), k
 
     def _stair_labels(self, depth, k, labels, rgb, pose, events):

@@ -112,6 +112,7 @@ def test_bad_frames_never_stop_the_runtime(recording):
         assert any(says in e for e in d.events), (change, d.events)
         assert d.state in STATES and np.all(np.isfinite(d.goal))
     assert d.frame == 20                               # the missing frames counted as time
+    assert ex._frame._cache_size() == 1                # and none recompiled the frame program
     later = ex.step(rec["depth"][21], k, pose[21], frame_index=21)
     assert later.floor == 0 and np.all(np.isfinite(later.goal))
     assert (later.belief > 0).sum() >= (first.belief > 0).sum()
