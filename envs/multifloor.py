@@ -63,6 +63,13 @@ class MultiFloorState:
     aim_path: jnp.ndarray    # float32 the world's path length (m) at the last decision
 
 
+def topology_for(wc):
+    """The topology's config for world config ``wc``: its M, cell size and success coverage, and
+    ``floor_budget`` = its episode."""
+    return TopologyConfig(M=wc.M, cell_size=wc.cell_size, success_coverage=wc.success_coverage,
+                          floor_budget=wc.episode_frames)
+
+
 class MultiFloorWorld:
     """The 2D world (``world_config``) on each floor, the topology (``topology_config``; default:
     the world's M, cell size and success coverage, ``floor_budget`` = the world's episode) and a
@@ -76,9 +83,7 @@ class MultiFloorWorld:
                  frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=CAMERA_HEIGHT,
                  camera_pitch_deg=CAMERA_PITCH_DEG, known_coverage=True):
         wc = world_config
-        tc = topology_config or TopologyConfig(M=wc.M, cell_size=wc.cell_size,
-                                               success_coverage=wc.success_coverage,
-                                               floor_budget=wc.episode_frames)
+        tc = topology_config or topology_for(wc)
         if sensing not in SENSING:
             raise ValueError(f"MultiFloorWorld: sensing is {sensing!r}; expected one of {SENSING}")
         if sensing == "depth" and model is None:
@@ -358,7 +363,7 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
     """One depth-sensing episode in one building, recorded as a robot would record it for the
     deployment runtime (``lite_jax.runtime``, ``python -m lite_jax.runtime replay``): per frame
     ``depth`` [N, H, W], ``labels``, ``pose`` [N, 4] (x, y, z, yaw), the camera's ``intrinsics``,
-    ``camera_height`` and ``camera_pitch_deg``, the map ``origin``, the episode's ``budget``, and the decisions taken there (``goal`` [N, 2]
+    ``camera_height`` and ``camera_pitch_deg``, the map ``origin``, the episode's ``budget`` and ``floor_budget``, and the decisions taken there (``goal`` [N, 2]
     (row, col), FSM ``state`` and topology ``floor``), up to AllExplored or ``max_frames``. The
     explorer's key at decision n is ``fold_in(key(seed), n)``, as the runtime's; ``mfw`` should
     have ``known_coverage=False`` (a robot has no true map). Host loop over decisions."""
@@ -404,6 +409,7 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
     H, W = out["depth"].shape[1:]
     out.update(intrinsics=np.asarray(hfov_intrinsics(H, W, c.hfov_deg), np.float64),
                origin=np.asarray(building.origin, np.float32), budget=np.int64(state.budget),
+               floor_budget=np.int64(mfw.fst.config.floor_budget),
                camera_height=np.float64(mfw.camera_height),
                camera_pitch_deg=np.float64(mfw.camera_pitch_deg))
     return out

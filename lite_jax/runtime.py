@@ -43,7 +43,7 @@ import numpy as np
 
 from envs.building import LABEL_STAIR
 from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
-from envs.multifloor import MultiFloorWorld, cell_pose, world_xy
+from envs.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from envs.pytree import replace
 from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
@@ -86,14 +86,21 @@ class Explorer:
     a learned policy (``from_bundle``); ``stairs``: "ground_truth" (``labels`` given with each
     frame, LABEL_STAIR where a stair is: the simulator's semantic sensor), "geometric"
     (``lite_jax.stairs.GeometricStairs`` on the depth point cloud), "yolo:PATH.onnx" (the paper's
-    YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``."""
+    YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``.
+    ``max_frames``: the episode's frame budget; ``floor_budget``: ExploringFloor frames on one floor
+    before it counts as explored (default: the world's ``episode_frames``)."""
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
                  origin=None, goal_std_scale=1.0, snap=False, seed=0,
-                 topology_config=None, max_frames=2 ** 30, jump_m=1.0, depth_scale=1.0):
+                 topology_config=None, max_frames=2 ** 30, floor_budget=None, jump_m=1.0, depth_scale=1.0):
         if not 0 <= goal_std_scale < float("inf"):
             raise ValueError(f"Explorer: goal_std_scale {goal_std_scale}: expected a finite number >= 0")
+        if floor_budget is not None:      # ExploringFloor frames on one floor (default: the episode's)
+            if not (isinstance(floor_budget, (int, np.integer)) and floor_budget > 0):
+                raise ValueError(f"Explorer: floor_budget {floor_budget!r}: expected a positive integer (frames)")
+            topology_config = dataclasses.replace(topology_config or topology_for(world_config),
+                                                  floor_budget=int(floor_budget))
         # the robot's depth is mapped by map_depth; the world's own sensing is never called
         self.mfw = MultiFloorWorld(world_config, topology_config, "2d", camera_height=camera_height,
                                    camera_pitch_deg=camera_pitch_deg, known_coverage=False)
@@ -300,15 +307,15 @@ class RecordingError(ValueError):
     pass
 
 
-META = ("origin", "budget", "camera_height", "camera_pitch_deg", "depth_scale")  # a recording's optional settings
+META = ("origin", "budget", "floor_budget", "camera_height", "camera_pitch_deg", "depth_scale")  # a recording's optional settings
 
 
 def load_recording(path):
     """Frames of a recording: an .npz (``depth`` [N, H, W] m (or integers x ``depth_scale``),
     ``pose`` [N, 4], ``intrinsics`` [4], [3, 3] or [N, 4]; optional ``labels``, ``rgb``,
-    ``frame_index``, ``origin``, ``budget``, ``camera_height``, ``camera_pitch_deg``,
+    ``frame_index``, ``origin``, ``budget``, ``floor_budget``, ``camera_height``, ``camera_pitch_deg``,
     ``depth_scale``) or a folder (``intrinsics.json`` {fx, fy, cx, cy} or {K}, optional
-    depth_scale / camera_height / camera_pitch_deg / origin;
+    depth_scale / camera_height / camera_pitch_deg / origin / budget / floor_budget;
     ``poses.csv`` with columns frame, x, y, z, yaw; ``depth/<frame>.png`` (16-bit) or ``.npy``;
     optional ``labels/<frame>.png``, ``rgb/<frame>.png``). A frame whose depth file is missing
     replays as a frame without depth. Returns (frames: list of dicts, meta: dict)."""
@@ -424,7 +431,8 @@ def replay(frames, explorer, out_dir, video=None, every=5):
     summary = {"frames": len(decisions), "stopped": bool(decisions and decisions[-1].stop),
                "final_state": decisions[-1].state if decisions else None,
                "floors": 1 + max([d.floor for d in decisions], default=-1),
-               "frames_with_events": sum(bool(d.events) for d in decisions)}
+               "frames_with_events": sum(bool(d.events) for d in decisions),
+               "budget": explorer.max_frames, "floor_budget": explorer.mfw.fst.config.floor_budget}
     atomic_write(os.path.join(out_dir, "summary.json"), lambda fh: fh.write(json.dumps(summary, indent=2).encode()))
     if video and pictures:
         write_video(os.path.join(out_dir, video), pictures)
@@ -453,8 +461,9 @@ def _explorer_from_args(a, meta):
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
-    if "budget" in meta:
-        kw["max_frames"] = int(meta["budget"])
+    for k, arg in (("budget", "max_frames"), ("floor_budget", "floor_budget")):
+        if k in meta:
+            kw[arg] = int(meta[k])
     if a.bundle:
         return Explorer.from_bundle(a.bundle, explorer=a.explorer, **kw)
     return Explorer(WorldConfig(L=a.L, M=a.M), a.explorer or "nearest_frontier", **kw)

@@ -153,7 +153,8 @@ def test_replay_cli_writes_the_recorded_decisions(tmp_path, recording):
     for i, r in enumerate(rows):
         assert r["state"] == STATES[rec["state"][i]] and int(r["floor"]) == rec["floor"][i]
         assert float(r["goal_row"]) == pytest.approx(rec["goal"][i][0], abs=1e-3)
-    assert json.load(open(out / "summary.json"))["frames"] == n
+    summary = json.load(open(out / "summary.json"))       # under the recording's budgets
+    assert (summary["frames"], summary["budget"], summary["floor_budget"]) == (n, rec["budget"], WORLD.episode_frames)
     assert (out / "maps.gif").stat().st_size > 1000
 
 
