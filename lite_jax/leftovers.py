@@ -59,12 +59,14 @@ def main(argv=None):
     p.add_argument("--split", default="val", choices=("train", "val", "test"))
     p.add_argument("--floors", type=int, default=32)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--snap", action="store_true", help="the checkpoints' goals through the frontier snap (eval.py --snap)")
     a = p.parse_args(argv)
     explorers, cfg = [], WorldConfig(L=240, M=480)
     for path in a.checkpoint:
         _, policy, world, _ = load_any(path)
         cfg = WorldConfig(**world)
-        explorers.append((path, lambda w, policy=policy: learned_goals(policy, w)))
+        explorers.append((path + (" + frontier snap" if a.snap else ""),
+                          lambda w, policy=policy: learned_goals(policy, w, snap=a.snap)))
     world = World(cfg)
     for m in filter(None, a.methods.split(",")):
         if m not in BASELINES:
