@@ -363,8 +363,9 @@ def record_episode(mfw, building, scene, choose_goal, key, max_frames=None, seed
     """One depth-sensing episode in one building, recorded as a robot would record it for the
     deployment runtime (``lite_jax.runtime``, ``python -m lite_jax.runtime replay``): per frame
     ``depth`` [N, H, W], ``labels``, ``pose`` [N, 4] (x, y, z, yaw), the camera's ``intrinsics``,
-    ``camera_height`` and ``camera_pitch_deg``, the map ``origin``, the episode's ``budget`` and ``floor_budget``, and the decisions taken there (``goal`` [N, 2]
-    (row, col), FSM ``state`` and topology ``floor``), up to AllExplored or ``max_frames``. The
+    ``camera_height`` and ``camera_pitch_deg``, the map ``origin``, the episode's ``budget`` and
+    ``floor_budget``, and the decisions taken there (``goal`` [N, 2] (row, col), FSM ``state`` and
+    topology ``floor``), up to AllExplored or ``max_frames``. The
     explorer's key at decision n is ``fold_in(key(seed), n)``, as the runtime's; ``mfw`` should
     have ``known_coverage=False`` (a robot has no true map). Host loop over decisions."""
     from envs.depth import hfov_intrinsics

@@ -463,7 +463,10 @@ def _explorer_from_args(a, meta):
             kw[k] = meta[k]
     for k, arg in (("budget", "max_frames"), ("floor_budget", "floor_budget")):
         if k in meta:
-            kw[arg] = int(meta[k])
+            v = meta[k]
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and v > 0 and float(v).is_integer()):
+                raise SystemExit(f"{a.recording}: {k} is {v!r}; expected a positive whole number of frames")
+            kw[arg] = int(v)
     if a.bundle:
         return Explorer.from_bundle(a.bundle, explorer=a.explorer, **kw)
     return Explorer(WorldConfig(L=a.L, M=a.M), a.explorer or "nearest_frontier", **kw)

@@ -181,6 +181,10 @@ def test_a_folder_recording_with_16_bit_depth_pngs(tmp_path, recording):
     ds = runtime.replay(frames, ex, str(tmp_path / "out"))
     assert len(ds) == n and any("no depth image" in e for e in ds[7].events)
     assert not ds[8].events and (ds[-1].belief > 0).sum() > (ds[0].belief > 0).sum()
+    spec = json.loads((d / "intrinsics.json").read_text())
+    (d / "intrinsics.json").write_text(json.dumps(dict(spec, floor_budget=12.5)))
+    with pytest.raises(SystemExit, match="floor_budget is 12.5; expected a positive whole number"):
+        runtime.main(["replay", str(d), str(tmp_path / "out2"), "--stairs", "none"])
     os.remove(d / "poses.csv")
     with pytest.raises(runtime.RecordingError, match="poses.csv"):
         runtime.load_recording(str(d))
