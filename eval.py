@@ -48,7 +48,7 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
-from lite_jax.explorers import BASELINES, EXPERTS, TABLE_METHODS
+from lite_jax.explorers import BASELINES, EXPERTS, TABLE_METHODS, baseline, snap_label
 from lite_jax.rollout import learned_goals, record_episodes
 from lite_jax.topology import TopologyConfig
 
@@ -396,6 +396,9 @@ def main(argv=None):
     ap.add_argument("--snap", action="store_true",
                     help="learned policies' goals move to the nearest frontier region of the local map "
                     "(a post-process, not the paper's LITE-2D)")
+    ap.add_argument("--snap-bias", type=float, metavar="A",
+                    help="learned policies' goals pick Nearest Frontier's cell of least path length from "
+                    "the agent + A x distance from the goal (cells; beyond the paper, RESULTS.md)")
     ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
                     help="also compare every method's goals with EXPERT's on the method's own observations "
                          f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
@@ -420,6 +423,10 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if not 0 <= a.goal_std_scale < float("inf"):
         fail(f"--goal-std-scale {a.goal_std_scale}: expected a finite number >= 0")
+    if a.snap_bias is not None and not 0 <= a.snap_bias < float("inf"):
+        fail(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
+    if a.snap and a.snap_bias is not None:
+        fail("--snap and --snap-bias are two snaps: give one")
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
     if bad:
@@ -445,9 +452,10 @@ def main(argv=None):
     for n in ds_names:
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
-    methods = [BASELINES[m] for m in names] + [
-        (c.label + goal_label(a.goal_std_scale) + (" + frontier snap" if a.snap else ""),
-         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap)) for c in checkpoints]
+    methods = [baseline(m, a.snap_bias) for m in names] + [
+        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias),
+         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias))
+        for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
     if (a.meshes or a.up != "auto") and not a.multi_floor:

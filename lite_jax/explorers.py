@@ -50,33 +50,47 @@ def robot_cells(c):
     return math.ceil(2 * c.agent_radius / c.cell_size)
 
 
-def frontier_cell(world):
+def frontier_cell(world, bias=None):
     """``(goal [2], maps) -> (cell [2], found)``: the nearest (straight-line) cell centre of a
-    frontier region at least the robot's diameter in the local map; ``goal`` where there is none."""
-    L, min_cells = world.config.L, robot_cells(world.config)
-    r, c = jnp.meshgrid(jnp.arange(L), jnp.arange(L), indexing="ij")
+    frontier region at least the robot's diameter in the local map; ``goal`` where there is none.
+    With ``bias`` A: Nearest Frontier's cell (reachable, beyond 0.5 m) of least path length from the
+    agent + A x distance from ``goal`` (cells): the goal biases Nearest Frontier's order."""
+    c = world.config
+    L, min_cells, min_d = c.L, robot_cells(c), 0.5 / c.cell_size
+    r, col = jnp.meshgrid(jnp.arange(L), jnp.arange(L), indexing="ij")
 
     def one(goal, maps):
-        f = frontier.frontier_regions(frontier.frontier_edges(local_belief(maps)), min_cells)
-        d = jnp.where(f, (c + 0.5 - goal[0]) ** 2 + (r + 0.5 - goal[1]) ** 2, jnp.inf).reshape(-1)
-        k = jnp.argmin(d)
-        found = jnp.isfinite(d[k])
+        b = local_belief(maps)
+        f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
+        d2 = (col + 0.5 - goal[0]) ** 2 + (r + 0.5 - goal[1]) ** 2
+        if bias is None:
+            cost = jnp.where(f, d2, jnp.inf)
+        else:
+            path = geodesic_from_agent(b, world, world.P * 2)
+            cost = jnp.where(f & (path >= min_d), path + bias * jnp.sqrt(d2), jnp.inf)
+        k = jnp.argmin(cost.reshape(-1))
+        found = jnp.isfinite(cost.reshape(-1)[k])
         return jnp.where(found, _cell_to_goal(k, L), goal), found
     return one
 
 
-def snap_goals(world):
+def snap_goals(world, bias=None):
     """``(goals [B, 2], maps [B, 8, L, L]) -> goals``, each moved to its ``frontier_cell`` (a goal
-    stays where there is no frontier): eval.py's ``--snap`` and ``ppo.snap``."""
-    cell = jax.vmap(frontier_cell(world))
+    stays where there is no frontier): eval.py's ``--snap`` / ``--snap-bias`` and ``ppo.snap``."""
+    cell = jax.vmap(frontier_cell(world, bias))
     return lambda goals, maps: cell(goals, maps)[0]
 
 
-def frontier_snap(choose, world):
+def frontier_snap(choose, world, bias=None):
     """``choose`` through ``snap_goals``. Not the paper's LITE-2D: a post-process measured in
     RESULTS.md (the learned goals land metres from a frontier)."""
-    snap = snap_goals(world)
+    snap = snap_goals(world, bias)
     return lambda key, obs: snap(choose(key, obs), obs.maps)
+
+
+def snap_label(snap, bias):
+    """A snapped explorer's row-label suffix ('' for none)."""
+    return f" + goal-biased NF snap (A={bias:g})" if bias is not None else " + frontier snap" if snap else ""
 
 
 def with_fallback(target, L):
@@ -240,11 +254,11 @@ def _random(world):
     return random_goals(world.config.L)
 
 
-def random_frontier(world):
+def random_frontier(world, bias=None):
     """Uniform random goals through ``snap_goals``: a random frontier region's cell, each likelier
     the more of the local map lies nearest it. The control of ``eval.py --snap`` (what the snap
-    gives without a policy)."""
-    return frontier_snap(_random(world), world)
+    gives without a policy); with ``bias``, of ``--snap-bias``."""
+    return frontier_snap(_random(world), world, bias)
 
 
 def random_global(world):
@@ -270,3 +284,12 @@ BASELINES = {
 # name: target(maps) -> (goal, found) of a World: the experts PPO can imitate (ppo.imitate)
 EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": utility_frontier_target}
 TABLE_METHODS = ("random", "nearest_frontier", "utility_frontier", "rh_nbv")   # eval.py's default
+
+
+def baseline(name, snap_bias=None):
+    """(label, make) of ``BASELINES[name]``; ``random_frontier`` takes the learned policies'
+    ``snap_bias`` (it is that snap's control: the snap without a policy)."""
+    label, make = BASELINES[name]
+    if name == "random_frontier" and snap_bias is not None:
+        return label + snap_label(False, snap_bias), lambda world: make(world, snap_bias)
+    return label, make

@@ -50,7 +50,7 @@ def stalled(coverage_area, decisions, last=10, gain_m2=0.5):
 
 def main(argv=None):
     from lite_jax.bundle import load_any
-    from lite_jax.explorers import BASELINES
+    from lite_jax.explorers import BASELINES, baseline, snap_label
     from lite_jax.rollout import learned_goals, record_episodes
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", default=[],
@@ -60,18 +60,20 @@ def main(argv=None):
     p.add_argument("--floors", type=int, default=32)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--snap", action="store_true", help="the checkpoints' goals through the frontier snap (eval.py --snap)")
+    p.add_argument("--snap-bias", type=float, metavar="A", help="the checkpoints' goals through the goal-biased "
+                   "Nearest Frontier snap (eval.py --snap-bias)")
     a = p.parse_args(argv)
     explorers, cfg = [], WorldConfig(L=240, M=480)
     for path in a.checkpoint:
         _, policy, world, _ = load_any(path)
         cfg = WorldConfig(**world)
-        explorers.append((path + (" + frontier snap" if a.snap else ""),
-                          lambda w, policy=policy: learned_goals(policy, w, snap=a.snap)))
+        explorers.append((path + snap_label(a.snap, a.snap_bias),
+                          lambda w, policy=policy: learned_goals(policy, w, snap=a.snap, snap_bias=a.snap_bias)))
     world = World(cfg)
     for m in filter(None, a.methods.split(",")):
         if m not in BASELINES:
             raise SystemExit(f"--methods: unknown {m!r}; valid: {', '.join(BASELINES)}")
-        explorers.append((BASELINES[m][0], lambda w, m=m: BASELINES[m][1](w)))
+        explorers.append(baseline(m, a.snap_bias))
     params = EnvParams.from_floors(generate_split("hm3d", a.split, 0, a.floors, M=cfg.M))
     cells, ids = np.asarray(params.floors.cells), jnp.arange(a.floors)
     print(f"hm3d {a.split} floors 0-{a.floors - 1}, seed {a.seed}, L={cfg.L} M={cfg.M}")

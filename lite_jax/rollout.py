@@ -85,13 +85,13 @@ def policy_goals(policy, config, std_scale=1.0):
     return choose
 
 
-def learned_goals(policy, world, std_scale=1.0, snap=False):
-    """``policy_goals``, optionally through ``explorers.frontier_snap`` (eval.py's and the runtime's
-    learned explorer)."""
+def learned_goals(policy, world, std_scale=1.0, snap=False, snap_bias=None):
+    """``policy_goals``, optionally through ``explorers.frontier_snap`` (``snap``, or ``snap_bias``
+    A: the goal-biased Nearest Frontier): eval.py's and the runtime's learned explorer."""
     choose = policy_goals(policy, world.config, std_scale)
-    if snap:
+    if snap or snap_bias is not None:
         from lite_jax.explorers import frontier_snap
-        choose = frontier_snap(choose, world)
+        choose = frontier_snap(choose, world, snap_bias)
     return choose
 
 

@@ -41,6 +41,10 @@ def test_eval_cli_errors_are_clear(tmp_path):
         ev.main(["--checkpoint", str(tmp_path / "none.npz")])
     with pytest.raises(SystemExit, match="unknown preset 'nope'"):
         ev.main(["--preset", "nope", "--floors", "1"])
+    with pytest.raises(SystemExit, match="--snap-bias -1.0: expected a finite number >= 0"):
+        ev.main(["--snap-bias", "-1", "--floors", "1"])
+    with pytest.raises(SystemExit, match="--snap and --snap-bias are two snaps"):
+        ev.main(["--snap", "--snap-bias", "1", "--floors", "1"])
 
 
 def test_nearest_frontier_skips_regions_smaller_than_the_robot():
@@ -220,3 +224,36 @@ def test_nearest_and_utility_frontier_match_numpy():
         S, dd = mine[0]
         assert S >= top * (1 - 1e-4) and abs(d[r, c] - dd.min()) <= 1e-3, (b, S, top, d[r, c], dd.min())
     assert found == B - 1
+
+
+def test_goal_biased_snap_matches_numpy():
+    """--snap-bias A: the snapped goal is the frontier-region cell, beyond min_dist_m by path, of
+    least path length + A x distance from the policy's goal (the reference planner's paths; a tie
+    within 1e-3 cells may go either way), so A = 0 is Nearest Frontier's cell and a large A a cell
+    near the goal; with no frontier the goal stays."""
+    from types import SimpleNamespace
+    from lite_jax.explorers import frontier_snap, local_belief, robot_cells
+    L, B = 48, 7
+    world = World(WorldConfig(L=L, M=240))
+    rng = np.random.default_rng(5)
+    maps = random_local_maps(rng, L, B)
+    goals = rng.uniform(0, L, (B, 2)).astype(np.float32)
+    obs = SimpleNamespace(maps=jnp.asarray(maps), orientation=jnp.zeros(B, jnp.int32))
+    picked = {}
+    for A in (0.0, 0.3, 5.0):
+        got = np.asarray(frontier_snap(lambda k, o: jnp.asarray(goals), world, A)(jax.random.PRNGKey(0), obs))
+        for b in range(B):
+            belief = np.asarray(local_belief(jnp.asarray(maps[b])))
+            d = geodesic_np(belief, world, world.P * 2)
+            f = ref.frontier_regions(ref.frontier_edges(belief), robot_cells(world.config))
+            rr, cc = np.mgrid[:L, :L]
+            cost = np.where(f & (d >= 0.5 / world.config.cell_size),
+                            d + A * np.hypot(cc + 0.5 - goals[b, 0], rr + 0.5 - goals[b, 1]), np.inf)
+            if not np.isfinite(cost.min()):
+                assert b == B - 1
+                np.testing.assert_array_equal(got[b], goals[b])
+                continue
+            r, c = int(got[b, 1]), int(got[b, 0])
+            assert cost[r, c] <= cost.min() + 1e-3, (A, b, got[b], cost[r, c], cost.min())
+        picked[A] = got
+    assert (picked[0.0] != picked[5.0]).any(axis=1)[:-1].sum() >= 3      # the goal does move the choice
