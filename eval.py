@@ -43,14 +43,14 @@ from envs.depth import CAMERA_PITCH_DEG
 from envs.floor import FloorError, stack_floors
 from envs.maps import load_map_folder
 from envs.mesh_import import MESH_EXTENSIONS, UP_CHOICES, load_building_meshes
-from envs.multifloor import SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes
+from envs.multifloor import (SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes,
+                             topology_for)
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
 from lite_jax.explorers import BASELINES, EXPERTS, TABLE_METHODS, baseline, snap_label
 from lite_jax.rollout import learned_goals, record_episodes
-from lite_jax.topology import TopologyConfig
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
                  "lite2d_no_orientation": "LITE-2D w.o. Orientation", "ans_global": "ANS Global"}
@@ -276,8 +276,7 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         from envs.depth import scene_model
         m, scenes = depth_scenes(buildings)
         model, scenes = scene_model(m), jax.tree.map(jnp.asarray, scenes)
-    topo = TopologyConfig(F=F, S=max(8, batch.stair_on.shape[1]), M=M, cell_size=cfg.cell_size,
-                          success_coverage=cfg.success_coverage, floor_budget=cfg.episode_frames)
+    topo = dataclasses.replace(topology_for(cfg), F=F, S=max(8, batch.stair_on.shape[1]))
     mfw = MultiFloorWorld(cfg, topo, a.sensing, frames_per_floor=a.frames_per_floor, model=model,
                           camera_pitch_deg=a.camera_pitch)
     n_floors = np.asarray(batch.n_floors)

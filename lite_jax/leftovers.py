@@ -63,6 +63,8 @@ def main(argv=None):
     p.add_argument("--snap-bias", type=float, metavar="A", help="the checkpoints' goals through the goal-biased "
                    "Nearest Frontier snap (eval.py --snap-bias)")
     a = p.parse_args(argv)
+    if a.snap_bias is not None and not 0 <= a.snap_bias < float("inf"):
+        raise SystemExit(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
     explorers, cfg = [], WorldConfig(L=240, M=480)
     for path in a.checkpoint:
         _, policy, world, _ = load_any(path)
