@@ -40,6 +40,9 @@ class PPOConfig:
     # Frontier snap in training (not the paper's; off by default): each sampled goal moves to the
     # nearest frontier region (explorers.snap_goals) before the world takes it; evaluate with --snap.
     snap: bool = False
+    # >= 0: the goal-biased Nearest Frontier snap instead (explorers.frontier_cell, A = snap_bias);
+    # evaluate with --snap-bias A. < 0: none.
+    snap_bias: float = -1.0
 
     def __post_init__(self):
         from lite_jax.explorers import EXPERTS
@@ -49,6 +52,11 @@ class PPOConfig:
         if self.imitate and self.imitate_frames <= 0:
             raise ValueError(f"PPOConfig.imitate_frames: must be > 0 with imitate={self.imitate!r} "
                              f"(got {self.imitate_frames})")
+        if self.snap and self.snap_bias >= 0:
+            raise ValueError(f"PPOConfig.snap_bias: {self.snap_bias} with snap=True: two snaps, give one")
+        if not self.snap_bias < float("inf"):
+            raise ValueError(f"PPOConfig.snap_bias: expected a finite number (>= 0: the bias; < 0: none), "
+                             f"got {self.snap_bias}")
 
 
 @pytree_dataclass
@@ -121,9 +129,9 @@ def make_update(world, optimiser, cfg, mesh=None):
         expert = jax.vmap(EXPERTS[cfg.imitate](world))
 
     snap = None
-    if cfg.snap:
-        from lite_jax.explorers import snap_goals
-        snap = snap_goals(world)
+    if cfg.snap or cfg.snap_bias >= 0:
+        from lite_jax import explorers
+        snap = explorers.snap_goals(world, cfg.snap_bias if cfg.snap_bias >= 0 else None)
 
     def rollout(ts, env_params):
         def step(carry, _):

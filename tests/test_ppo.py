@@ -109,6 +109,34 @@ def test_snap_hands_the_world_the_nearest_frontier_cell():
     assert float(m["reward"]) == 0.0 and float(m["goal_dist"]) > 0.0
 
 
+@dataclasses.dataclass(frozen=True)
+class _BiasCfg(_SnapCfg):   # cells 0.5 m: Nearest Frontier's 0.5 m minimum is one cell
+    cell_size: float = 0.5
+    plan_stride: int = 1
+
+
+def test_snap_bias_hands_the_world_the_goal_biased_frontier_cell(monkeypatch):
+    """ppo.snap_bias A: goals go through explorers.snap_goals(world, A) (the bandit's lone target
+    cell, reachable through unknown space); snap and snap_bias at once is refused."""
+    from envs import floor as fl
+    from lite_jax import explorers
+    biases, snap_goals = [], explorers.snap_goals
+    monkeypatch.setattr(explorers, "snap_goals", lambda world, bias=None: biases.append(bias) or snap_goals(world, bias))
+    env, opt = GoalBandit(), adamw(3e-3)
+    env.config, env.P, env.plan_offsets = _BiasCfg(), 16, fl.disk_offsets(0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
+    cfg = PPOConfig(num_envs=32, num_steps=2, epochs=1, minibatches=1, snap_bias=0.3)
+    ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+    _, m = jax.jit(make_update(env, opt, cfg))(ts, None)
+    assert biases == [0.3]
+    # sampled goals score about -0.52; a target on the agent's own cell is no Nearest Frontier cell (it stays)
+    assert float(m["reward"]) > -0.05 and float(m["goal_dist"]) > 0.0
+    with pytest.raises(ValueError, match="PPOConfig.snap_bias: 0.3 with snap=True: two snaps"):
+        PPOConfig(snap=True, snap_bias=0.3)
+    with pytest.raises(ValueError, match="PPOConfig.snap_bias: expected a finite number"):
+        PPOConfig(snap_bias=float("nan"))
+
+
 def test_a_goal_distribution_inverts_its_squash():
     """sample_of_goal: the u of a goal maps back to that goal (the expert's target for imitation)."""
     from lite_jax.policies import PatchMixture, SquashedNormal
