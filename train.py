@@ -4,6 +4,7 @@
   python train.py --config configs/lite2d.yaml      # the paper's setting (L=240, M=480)
   python train.py train.policy=ans_global ppo.num_envs=32
   python train.py --resume runs/lite2d-...                # continue a killed run
+  python train.py --config configs/lite2d.yaml train.init_from=lite_jax/bundles/lite2d   # fine-tune its weights
 
 At the end the policy and the random-goal explorer run one episode on each of the same held-out
 'val' floors, and the script says whether the policy covers more.
@@ -13,6 +14,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # XLA's CPU QR (orthogonal init) oversubscribes
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -52,6 +54,31 @@ def annealed_goal_std(tc, it, std0):
     The schedule spans train.iterations: a resume that extends them stretches what is left."""
     frac = (it - 1) / max(tc.iterations - 1, 1)
     return std0 * (tc.goal_std_final / std0) ** frac
+
+
+def initial_policy(tc, wc, key):
+    """The policy a run starts from: fresh (``make_policy``) or, with ``train.init_from``, the
+    weights of a bundle / run / policy.npz of the same policy and L (train.goal_std > 0 resets
+    their goal std). Raises ValueError naming the file."""
+    goal_std = {"goal_std": tc.goal_std} if tc.goal_std > 0 else {}
+    if not tc.init_from:
+        return make_policy(tc.policy, key, wc.L, **goal_std)
+    from lite_jax.bundle import BundleError, load_any
+    try:
+        name, policy, world, _ = load_any(tc.init_from)
+    except BundleError as e:
+        raise ValueError(f"train.init_from: {e}") from None
+    if name != tc.policy:
+        raise ValueError(f"train.init_from: {tc.init_from} holds a {name!r} policy; this run trains "
+                         f"train.policy={tc.policy!r}")
+    for field, ours in (("L", wc.L), ("G", wc.G or wc.M)):   # what the policy observes
+        if int(world[field]) != ours:
+            raise ValueError(f"train.init_from: {tc.init_from} was trained at {field}={world[field]}; this run "
+                             f"observes {field}={ours}")
+    if goal_std:
+        fresh = make_policy(tc.policy, key, wc.L, **goal_std)
+        policy = replace(policy, log_std=fresh.log_std)
+    return policy
 
 
 def init_distributed():
@@ -157,7 +184,10 @@ def main(argv=None):
     world = World(wc)
     key = jax.random.PRNGKey(tc.seed)
     k_pol, k_ts, k_eval = jax.random.split(key, 3)
-    policy = make_policy(tc.policy, k_pol, wc.L, **({"goal_std": tc.goal_std} if tc.goal_std > 0 else {}))
+    try:   # (a resumed run's weights come from its own state)
+        policy = initial_policy(dataclasses.replace(tc, init_from="") if a.resume else tc, wc, k_pol)
+    except ValueError as e:
+        sys.exit(f"train.py: {e}")
     opt = adamw(tc.lr, max_grad_norm=tc.max_grad_norm, lr_scale=log_std_lr_scale(tc))
 
     def bank_start(it):   # the bank is refreshed with never-seen floors every refresh_every iterations

@@ -24,6 +24,7 @@ class TrainConfig:
     eval_floors: int = 16          # held-out 'val' floors for the final comparison; 0: none
     checkpoint_every: int = 20
     devices: int = 1               # devices the env axis is sharded over (0: all, of every host)
+    init_from: str = ""            # a bundle, run directory or policy.npz to start from (fine-tuning); "": fresh
 
     def __post_init__(self):
         for ok, msg, key in ((self.lr > 0, "must be > 0", "lr"), (self.log_std_lr >= 0, "must be >= 0", "log_std_lr"),

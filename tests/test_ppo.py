@@ -269,6 +269,38 @@ def test_annealed_goal_std_is_followed_not_learned(tmp_path):
         TrainConfig(goal_std_final=-1.0)
 
 
+def test_a_run_fine_tunes_another_runs_weights(tmp_path):
+    """train.init_from: the run starts from the given run's policy (at lr 1e-9 it ends where that one
+    did, leaf for leaf, far from a fresh init); goal_std > 0 resets only the goal std; another
+    policy, L or G is refused naming the file."""
+    import train
+    from lite_jax.config import TrainConfig
+    from envs.pytree import replace
+    from envs.world import WorldConfig
+    src, ft = str(tmp_path / "src"), str(tmp_path / "ft")
+    train.main(["--run-dir", src] + TINY + ["train.iterations=1", "train.eval_floors=0"])
+    train.main(["--run-dir", ft] + TINY + ["train.iterations=1", "train.eval_floors=0", "train.lr=1e-9",
+                                           f"train.init_from={src}"])
+    like = make_policy("lite2d", jax.random.PRNGKey(0), 48)
+    a, _ = checkpoint.load(src + "/policy.npz", like)
+    b, _ = checkpoint.load(ft + "/policy.npz", like)
+    for x, y, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(like)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6)
+    assert max(float(jnp.abs(x - z).max()) for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(like))) > 0.01
+    wc = WorldConfig(L=48, M=240)
+    p = train.initial_policy(TrainConfig(init_from=src, goal_std=0.25), wc, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.exp(np.asarray(p.log_std)), 0.25, rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(replace(p, log_std=a.log_std)), jax.tree.leaves(a)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for tc, w, msg in ((TrainConfig(init_from=src, policy="ans_global"), wc, "holds a 'lite2d' policy; this run "
+                        "trains train.policy='ans_global'"),
+                       (TrainConfig(init_from=src), WorldConfig(L=80, M=240), "trained at L=48; this run observes L=80"),
+                       (TrainConfig(init_from=src), WorldConfig(L=48, M=480), "trained at G=240; this run observes G=480"),
+                       (TrainConfig(init_from=str(tmp_path / "none")), wc, "none does not exist")):
+        with pytest.raises(ValueError, match="train.init_from: .*" + msg):
+            train.initial_policy(tc, w, jax.random.PRNGKey(0))
+
+
 def checkpoint_like(run_dir):
     """A TrainState of the run's shapes, to load a state checkpoint into."""
     from envs.world import EnvParams, World
