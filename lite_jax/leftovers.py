@@ -9,7 +9,8 @@ for the episodes that end at or below the success coverage it prints, from the f
 explorable area still unexplored (m^2), in how many pockets (8-connected, at least
 ``min_pocket_m2``), the share of it outside the final local window (L x L, centred on the agent:
 where no goal can be placed) and its median distance from the agent, and the share of the last
-10 decisions that gained under 0.5 m^2.
+10 decisions that gained under 0.5 m^2; over every episode, how far its goals lay from the agent
+and how far it walked per decision.
 """
 import argparse
 
@@ -46,6 +47,17 @@ def stalled(coverage_area, decisions, last=10, gain_m2=0.5):
     ca = np.asarray(coverage_area[:decisions], np.float64)
     gains = np.diff(np.concatenate([[0.0], ca]))[-last:]
     return float(np.mean(gains < gain_m2))
+
+
+def pace(goal, pose, path_length, ends, cell_size):
+    """Over the decisions of every episode (``ends`` [n] decisions each; ``goal`` [T + 1, n, 2] and
+    ``pose`` [T + 1, n, 3] in cells and ``path_length`` [T + 1, n] m, at the reset and after each
+    decision): the median distance of a decision's goal from where the agent stood (m) and the
+    mean path walked per decision (m)."""
+    goal, pose, path = (np.asarray(x, np.float64) for x in (goal, pose, path_length))
+    live = np.arange(goal.shape[0] - 1)[:, None] < np.asarray(ends)[None, :]   # [T, n]
+    reach = np.linalg.norm(goal[1:] - pose[:-1, :, :2], axis=-1) * cell_size
+    return float(np.median(reach[live])), float(np.diff(path, axis=0)[live].mean())
 
 
 def main(argv=None):
@@ -94,11 +106,13 @@ def main(argv=None):
                              stalled=stalled(cur["coverage_area"][:, j], ends[j])))
         mean = {k: np.mean([r[k] for r in rows]) if rows else float("nan") for k in
                 ("missing_m2", "pockets", "outside_window", "median_dist_m", "stalled")}
+        reach, walk = pace(snaps["goal"], snaps["pose"], snaps["path_length"], ends, cfg.cell_size)
         print(f"{label}: CR {cr.mean():.3f}, SR {1 - len(failed) / a.floors:.3f}; {len(failed)} episodes "
               f"short of success: missing {mean['missing_m2']:.1f} m^2 in {mean['pockets']:.1f} pockets, "
               f"{mean['outside_window']:.2f} of it outside the final local window, median "
               f"{mean['median_dist_m']:.2f} m from the agent; last 10 decisions gaining < 0.5 m^2: "
-              f"{mean['stalled']:.2f}")
+              f"{mean['stalled']:.2f}; every episode: goal {reach:.2f} m from the agent (median), "
+              f"{walk:.2f} m walked per decision (mean)")
 
 
 if __name__ == "__main__":

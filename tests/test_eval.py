@@ -274,7 +274,7 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     window and the median distance are those counted by hand."""
     from envs import floor as fl
     from envs.sensor import EXPLORED
-    from lite_jax.leftovers import leftovers, stalled
+    from lite_jax.leftovers import leftovers, pace, stalled
     M, L, res = 64, 16, 0.5
     cells = np.full((M, M), fl.EXPLORABLE, np.uint8)
     belief = np.full((M, M), EXPLORED, np.uint8)
@@ -295,3 +295,11 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     assert leftovers(cells, np.full((M, M), EXPLORED, np.uint8), pose, tl, L, res)["missing_m2"] == 0
     # coverage after each decision: gains 5, 0.2, 0.3, 2 -> 2 of the last 3 under 0.5 m^2
     assert stalled([5.0, 5.2, 5.5, 7.5, 7.5], 4, last=3) == pytest.approx(2 / 3)
+    # pace: episode 0 ends after 2 decisions, episode 1 after 1 (its later decisions not counted)
+    goal = np.array([[[0, 0], [0, 0]], [[3, 4], [0, 2]], [[6, 8], [9, 9]], [[9, 9], [9, 9]]], float)
+    pose = np.array([[[0, 0, 0], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]], [[3, 4, 0], [9, 9, 0]],
+                     [[5, 5, 0], [9, 9, 0]]], float)
+    path = np.array([[0, 0], [1.0, 0.5], [3.0, 9.0], [4.0, 9.0]])
+    reach, walk = pace(goal, pose, path, [2, 1], res)
+    assert reach == pytest.approx(np.median([5, 10, 2]) * res)
+    assert walk == pytest.approx(np.mean([1.0, 2.0, 0.5]))
