@@ -270,19 +270,20 @@ def test_annealed_goal_std_is_followed_not_learned(tmp_path):
 
 
 def test_a_run_fine_tunes_another_runs_weights(tmp_path):
-    """train.init_from: the run starts from the given run's policy (at lr 1e-9 it ends where that one
-    did, leaf for leaf, far from a fresh init); goal_std > 0 resets only the goal std; another
+    """train.init_from: the run starts from the given run's policy (at lr 1e-9 it ends on those
+    weights, leaf for leaf, far from another init); goal_std > 0 resets only the goal std; another
     policy, L or G is refused naming the file."""
     import train
-    from lite_jax.config import TrainConfig
     from envs.pytree import replace
     from envs.world import WorldConfig
+    from lite_jax.config import TrainConfig, to_dict
     src, ft = str(tmp_path / "src"), str(tmp_path / "ft")
-    train.main(["--run-dir", src] + TINY + ["train.iterations=1", "train.eval_floors=0"])
+    cfg = to_dict(load_config(None, TINY))   # a run's policy.npz, as train.py writes it (other weights)
+    a = make_policy("lite2d", jax.random.PRNGKey(7), 48)
+    checkpoint.save(src + "/policy.npz", a, {"policy": "lite2d", "iteration": 1, "frames": 100, "config": cfg})
     train.main(["--run-dir", ft] + TINY + ["train.iterations=1", "train.eval_floors=0", "train.lr=1e-9",
                                            f"train.init_from={src}"])
-    like = make_policy("lite2d", jax.random.PRNGKey(0), 48)
-    a, _ = checkpoint.load(src + "/policy.npz", like)
+    like = make_policy("lite2d", jax.random.PRNGKey(0), 48)   # another init
     b, _ = checkpoint.load(ft + "/policy.npz", like)
     for x, y, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(like)):
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6)
