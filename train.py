@@ -58,20 +58,20 @@ def annealed_goal_std(tc, it, std0):
 
 def initial_policy(tc, wc, key):
     """The policy a run starts from: fresh (``make_policy``) or, with ``train.init_from``, the
-    weights of a bundle / run / policy.npz of the same policy and L (train.goal_std > 0 resets
+    weights of a bundle / run / policy.npz of the same policy, L and G (train.goal_std > 0 resets
     their goal std). Raises ValueError naming the file."""
     goal_std = {"goal_std": tc.goal_std} if tc.goal_std > 0 else {}
     if not tc.init_from:
         return make_policy(tc.policy, key, wc.L, **goal_std)
-    from lite_jax.bundle import BundleError, load_any
+    from lite_jax.bundle import load_any
     try:
         name, policy, world, _ = load_any(tc.init_from)
-    except BundleError as e:
+    except ValueError as e:   # (a BundleError is one)
         raise ValueError(f"train.init_from: {e}") from None
     if name != tc.policy:
         raise ValueError(f"train.init_from: {tc.init_from} holds a {name!r} policy; this run trains "
                          f"train.policy={tc.policy!r}")
-    for field, ours in (("L", wc.L), ("G", wc.G or wc.M)):   # what the policy observes
+    for field, ours in (("L", wc.L), ("G", wc.observed_global)):   # what the policy observes
         if int(world[field]) != ours:
             raise ValueError(f"train.init_from: {tc.init_from} was trained at {field}={world[field]}; this run "
                              f"observes {field}={ours}")
