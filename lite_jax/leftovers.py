@@ -112,7 +112,7 @@ def main(argv=None):
               f"{mean['outside_window']:.2f} of it outside the final local window, median "
               f"{mean['median_dist_m']:.2f} m from the agent; last 10 decisions gaining < 0.5 m^2: "
               f"{mean['stalled']:.2f}; every episode: goal {reach:.2f} m from the agent (median), "
-              f"{walk:.2f} m walked per decision (mean)")
+              f"{walk:.2f} m walked per decision (mean); short on floors {failed}")
 
 
 if __name__ == "__main__":
