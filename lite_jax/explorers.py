@@ -53,21 +53,19 @@ def robot_cells(c):
 def frontier_cell(world, bias=None):
     """``(goal [2], maps) -> (cell [2], found)``: the nearest (straight-line) cell centre of a
     frontier region at least the robot's diameter in the local map; ``goal`` where there is none.
-    With ``bias`` A: Nearest Frontier's cell (reachable, beyond 0.5 m) of least path length from the
-    agent + A x distance from ``goal`` (cells): the goal biases Nearest Frontier's order."""
-    c = world.config
-    L, min_cells, min_d = c.L, robot_cells(c), 0.5 / c.cell_size
+    With ``bias`` A: of ``nearest_frontier_paths``' candidates, the one of least path length from
+    the agent + A x distance from ``goal`` (cells): the goal biases Nearest Frontier's order."""
+    L, min_cells = world.config.L, robot_cells(world.config)
     r, col = jnp.meshgrid(jnp.arange(L), jnp.arange(L), indexing="ij")
+    paths = None if bias is None else nearest_frontier_paths(world)
 
     def one(goal, maps):
-        b = local_belief(maps)
-        f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
         d2 = (col + 0.5 - goal[0]) ** 2 + (r + 0.5 - goal[1]) ** 2
         if bias is None:
+            f = frontier.frontier_regions(frontier.frontier_edges(local_belief(maps)), min_cells)
             cost = jnp.where(f, d2, jnp.inf)
         else:
-            path = geodesic_from_agent(b, world, world.P * 2)
-            cost = jnp.where(f & (path >= min_d), path + bias * jnp.sqrt(d2), jnp.inf)
+            cost = paths(maps) + bias * jnp.sqrt(d2)
         k = jnp.argmin(cost.reshape(-1))
         found = jnp.isfinite(cost.reshape(-1)[k])
         return jnp.where(found, _cell_to_goal(k, L), goal), found
@@ -103,22 +101,33 @@ def with_fallback(target, L):
     return choose
 
 
+def nearest_frontier_paths(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
+    """``paths(maps) -> [L, L]``: Nearest Frontier's candidates, the path length from the agent
+    (cells) of each frontier edge cell beyond ``min_dist_m`` of the frontier regions at least
+    ``min_region_m`` long (default the robot's diameter); inf elsewhere."""
+    c = world.config
+    sweeps = sweeps or world.P * 2
+    min_d = min_dist_m / c.cell_size
+    min_cells = robot_cells(c) if min_region_m is None else math.ceil(min_region_m / c.cell_size)
+
+    def paths(maps):
+        b = local_belief(maps)
+        f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
+        d = geodesic_from_agent(b, world, sweeps)
+        return jnp.where(f & (d >= min_d), d, jnp.inf)
+    return paths
+
+
 def nearest_frontier_target(world, min_dist_m=0.5, min_region_m=None, sweeps=None):
     """Yamauchi (1997): the frontier edge cell nearest by path length (beyond ``min_dist_m``) of
     the frontier regions at least ``min_region_m`` long (default the robot's diameter, as there:
     a smaller gap cannot be passed, nor a sliver behind a corner seen from it).
     ``target(maps) -> (goal, found)``."""
-    c = world.config
-    L = c.L
-    sweeps = sweeps or world.P * 2
-    min_d = min_dist_m / c.cell_size
-    min_cells = robot_cells(c) if min_region_m is None else math.ceil(min_region_m / c.cell_size)
+    L = world.config.L
+    paths = nearest_frontier_paths(world, min_dist_m, min_region_m, sweeps)
 
     def target(maps):
-        b = local_belief(maps)
-        f = frontier.frontier_regions(frontier.frontier_edges(b), min_cells)
-        d = geodesic_from_agent(b, world, sweeps)
-        cost = jnp.where(f & (d >= min_d), d, jnp.inf).reshape(-1)
+        cost = paths(maps).reshape(-1)
         k = jnp.argmin(cost)
         return _cell_to_goal(k, L), jnp.isfinite(cost[k])
     return target
