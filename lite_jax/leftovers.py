@@ -9,8 +9,9 @@ for the episodes that end at or below the success coverage it prints, from the f
 explorable area still unexplored (m^2), in how many pockets (8-connected, at least
 ``min_pocket_m2``), the share of it outside the final local window (L x L, centred on the agent:
 where no goal can be placed) and its median distance from the agent, and the share of the last
-10 decisions that gained under 0.5 m^2; over every episode, how far its goals lay from the agent
-and how far it walked per decision.
+10 decisions that gained under 0.5 m^2; over every episode, how far its goals lay from the agent,
+how far it walked per decision and what its decisions came to (``decision_kinds``: a gain, or why
+none), over every episode and over those that ended short.
 """
 import argparse
 
@@ -60,9 +61,26 @@ def pace(goal, pose, path_length, ends, cell_size):
     return float(np.median(reach[live])), float(np.diff(path, axis=0)[live].mean())
 
 
+KINDS = ("gained", "no frontier", "no reachable frontier", "reached, no gain", "not reached, no gain")
+
+
+def decision_kinds(gain, frontier_gap, expert_range, left, ends, gain_m2=0.5, reach_m=0.5):
+    """What each decision came to, as the shares of ``KINDS`` over the live decisions (``ends``
+    [n] decisions per episode; the rest [T, n]): it ``gained`` at least ``gain_m2`` (m^2), or, with
+    less, its observation held no frontier region of the robot's size in the local map
+    (``frontier_gap`` NaN, ``rollout.record_episodes``' goal trace), or frontier regions but no
+    Nearest Frontier target (``expert_range`` NaN: none reachable beyond 0.5 m), or the agent
+    ended within ``reach_m`` of its goal (``left`` m), or it did not."""
+    gain, fgap, erange, left = (np.asarray(x, np.float64) for x in (gain, frontier_gap, expert_range, left))
+    live = np.arange(gain.shape[0])[:, None] < np.asarray(ends)[None, :]
+    kind = np.select([gain >= gain_m2, np.isnan(fgap), np.isnan(erange), left < reach_m],
+                     [0, 1, 2, 3], 4)[live]
+    return np.bincount(kind, minlength=len(KINDS)) / max(kind.size, 1)
+
+
 def main(argv=None):
     from lite_jax.bundle import load_any
-    from lite_jax.explorers import BASELINES, baseline, snap_label
+    from lite_jax.explorers import BASELINES, baseline, nearest_frontier_target, snap_label
     from lite_jax.rollout import learned_goals, record_episodes
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", default=[],
@@ -94,7 +112,8 @@ def main(argv=None):
     for label, make in explorers:
         choose = make(world)
         cur, snaps = jax.device_get(jax.jit(lambda k: record_episodes(
-            world, params, choose, k, ids, a.floors))(jax.random.PRNGKey(a.seed)))
+            world, params, choose, k, ids, a.floors, expert=nearest_frontier_target(world)))(
+            jax.random.PRNGKey(a.seed)))
         ends = cur["frames"][-1] // cfg.frames_per_goal
         cr = cur["coverage_ratio"][-1]
         failed = [j for j in range(a.floors) if cr[j] <= cfg.success_coverage]
@@ -107,12 +126,18 @@ def main(argv=None):
         mean = {k: np.mean([r[k] for r in rows]) if rows else float("nan") for k in
                 ("missing_m2", "pockets", "outside_window", "median_dist_m", "stalled")}
         reach, walk = pace(snaps["goal"], snaps["pose"], snaps["path_length"], ends, cfg.cell_size)
+        gain = np.diff(cur["coverage_area"], axis=0, prepend=0.0)
+        left = np.linalg.norm(snaps["pose"][1:, ..., :2] - snaps["goal"][1:], axis=-1) * cfg.cell_size
+        kinds = lambda e: decision_kinds(gain, cur["frontier_gap"], cur["expert_range"], left, e)
+        short = np.where(cr <= cfg.success_coverage, ends, 0)
         print(f"{label}: CR {cr.mean():.3f}, SR {1 - len(failed) / a.floors:.3f}; {len(failed)} episodes "
               f"short of success: missing {mean['missing_m2']:.1f} m^2 in {mean['pockets']:.1f} pockets, "
               f"{mean['outside_window']:.2f} of it outside the final local window, median "
               f"{mean['median_dist_m']:.2f} m from the agent; last 10 decisions gaining < 0.5 m^2: "
               f"{mean['stalled']:.2f}; every episode: goal {reach:.2f} m from the agent (median), "
               f"{walk:.2f} m walked per decision (mean); short on floors {failed}")
+        for name, e in (("every episode", ends), ("the episodes short", short)):
+            print(f"  decisions, {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in zip(KINDS, kinds(e))))
 
 
 if __name__ == "__main__":

@@ -274,7 +274,7 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     window and the median distance are those counted by hand."""
     from envs import floor as fl
     from envs.sensor import EXPLORED
-    from lite_jax.leftovers import leftovers, pace, stalled
+    from lite_jax.leftovers import decision_kinds, leftovers, pace, stalled
     M, L, res = 64, 16, 0.5
     cells = np.full((M, M), fl.EXPLORABLE, np.uint8)
     belief = np.full((M, M), EXPLORED, np.uint8)
@@ -303,3 +303,13 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     reach, walk = pace(goal, pose, path, [2, 1], res)
     assert reach == pytest.approx(np.median([5, 10, 2]) * res)
     assert walk == pytest.approx(np.mean([1.0, 2.0, 0.5]))
+    # decision kinds: episode 0 lives 5 decisions, episode 1 two (its third not counted)
+    nan = np.nan
+    gain = np.array([[2.0, 0.1], [0.1, 0.6], [0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
+    fgap = np.array([[1.0, 3.0], [nan, 2.0], [2.0, nan], [4.0, 1.0], [5.0, 1.0]])
+    erange = np.array([[9.0, nan], [nan, 9.0], [nan, 9.0], [9.0, 9.0], [9.0, 9.0]])
+    left = np.array([[0.1, 0.2], [0.1, 3.0], [0.1, 1.0], [0.2, 1.0], [2.0, 1.0]])
+    # episode 0: gained, no frontier, no reachable frontier, reached, not reached;
+    # episode 1: no reachable frontier (fgap finite, erange NaN), gained
+    np.testing.assert_allclose(decision_kinds(gain, fgap, erange, left, [5, 2]),
+                               np.array([2, 1, 2, 1, 1]) / 7)
