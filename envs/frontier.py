@@ -13,8 +13,12 @@ from envs.sensor import EXPLORED, OBSTACLE
 
 def frontier_edges(belief):
     """bool mask of frontier edge cells of a belief map (cells beyond its border count as known)."""
-    known = (belief & EXPLORED) > 0
-    free = known & ((belief & OBSTACLE) == 0)
+    return edges_of((belief & EXPLORED) > 0, (belief & OBSTACLE) > 0)
+
+
+def edges_of(known, obstacle):
+    """``frontier_edges`` of the bool masks of known and of obstacle cells."""
+    free = known & ~obstacle
     p = jnp.pad(known, 1, constant_values=True)
     unknown_nb = ~(p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:])
     return free & unknown_nb

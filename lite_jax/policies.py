@@ -22,6 +22,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from envs import frontier
 from envs.pytree import pytree_dataclass, static_field
 from envs.world import ORIENTATION_BINS as N_ORIENTATIONS   # 5-degree heading bins
 from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock, jit_init,
@@ -162,6 +163,10 @@ class Lite2D:
     global_goal=True (beyond the paper, whose goal lies in the local map; ANS's long-term goal):
     the goal is a point of the global map, each token's patch centre that of its global
     (pooled) channels, so the policy can send the robot to what its local map no longer shows.
+    frontier_input=True (beyond the paper, whose input is the 8 maps): the CNN also reads the
+    frontier edge cells (``envs.frontier.edges_of``) of the local and of the pooled global
+    belief, derived from the 8 maps inside the policy (its input is unchanged), so the goal branch
+    need not find one-cell frontiers in the explored channels itself.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
@@ -178,20 +183,21 @@ class Lite2D:
     orientation: bool = static_field(default=True)
     mixture: bool = static_field(default=False)
     global_goal: bool = static_field(default=False)
+    frontier_input: bool = static_field(default=False)
 
     @staticmethod
     @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
              d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
-             mixture=False, global_goal=False, goal_std=None):
+             mixture=False, global_goal=False, frontier_input=False, goal_std=None):
         for on, what in ((state_std, "state_std"), (mixture, "mixture")):
             if on and not attention:
                 raise ValueError(f"Lite2D: {what} needs attention=True (the tokens)")
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
-        c_in = (N_CHANNELS,) + tuple(channels[:-1])
+        c_in = (N_CHANNELS + 2 * frontier_input,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
                     for a, b in zip(c_in, channels))
-        P, _, C = jax.eval_shape(Lite2D._features_of, cnn,
+        P, _, C = jax.eval_shape(lambda cnn, m: Lite2D._features_of(cnn, m, frontier_input), cnn,
                                  jax.ShapeDtypeStruct((N_CHANNELS, L, L), jnp.uint8)).shape
         patch = pos = norm = flat = None
         blocks = ()
@@ -216,10 +222,13 @@ class Lite2D:
             goal_std = 0.5 / P if mixture else GOAL_STD_INIT
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
                       jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention,
-                      orientation, mixture, global_goal)
+                      orientation, mixture, global_goal, frontier_input)
 
     @staticmethod
-    def _features_of(cnn, maps):
+    def _features_of(cnn, maps, frontier_input=False):
+        if frontier_input:      # the frontier edges of the local (0, 1) and global (4, 5) beliefs
+            edges = [frontier.edges_of(maps[k + 1] > 0, maps[k] > 0) for k in (0, 4)]
+            maps = jnp.concatenate([maps, jnp.stack(edges).astype(maps.dtype)])
         x = maps.astype(cnn[0].weight.dtype).transpose(1, 2, 0)   # CHW -> HWC
         for conv in cnn:
             x = jax.nn.relu(conv(x))
@@ -227,7 +236,7 @@ class Lite2D:
 
     def features(self, maps):
         """CNN features [P, P, C] of the stacked map [8, L, L]."""
-        return Lite2D._features_of(self.cnn, maps)
+        return Lite2D._features_of(self.cnn, maps, self.frontier_input)
 
     def tokens(self, maps):
         """The encoder's output tokens [P^2, d]."""
@@ -316,6 +325,8 @@ POLICIES = {
     "lite2d_state_std": lambda key, L, **kw: Lite2D.init(key, L, state_std=True, **kw),
     "lite2d_mixture": lambda key, L, **kw: Lite2D.init(key, L, mixture=True, **kw),
     "lite2d_global": lambda key, L, **kw: Lite2D.init(key, L, global_goal=True, **kw),
+    "lite2d_frontier": lambda key, L, **kw: Lite2D.init(key, L, frontier_input=True, **kw),
+    "lite2d_frontier_mixture": lambda key, L, **kw: Lite2D.init(key, L, frontier_input=True, mixture=True, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
 }
 

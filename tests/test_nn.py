@@ -200,7 +200,8 @@ def test_lite2d_tokens_at_paper_size():
 
 
 @pytest.mark.parametrize("name,L", [(n, L) for n in sorted(pol.POLICIES) for L in (48, 240)
-                                    if not (n in ("lite2d_state_std", "lite2d_mixture", "lite2d_global") and L == 240)])
+                                    if not (n in ("lite2d_state_std", "lite2d_mixture", "lite2d_global",
+                                             "lite2d_frontier_mixture") and L == 240)])
 def test_policies_run(name, L):    # these change only the head: L=240 as lite2d's
     model = policy(name, L)
     rng = np.random.default_rng(8)
@@ -211,6 +212,28 @@ def test_policies_run(name, L):    # these change only the head: L=240 as lite2d
     assert log_std.shape == (3, 2) and value.shape == (3,)
     assert all(np.all(np.isfinite(x)) for x in (head, log_std, value))
     assert jax.eval_shape(model.features, maps[0]).shape[:2] == (L // 16, L // 16)
+
+
+def test_frontier_input_reads_the_frontier_edges_of_both_beliefs():
+    """lite2d_frontier: its CNN reads the 8 maps and, as channels 9 and 10, the frontier edges of
+    the local and of the pooled global belief (envs.reference.frontier_edges); on sparse random
+    beliefs there are edges in both and the features differ from those of zeroed edge channels."""
+    from envs import reference
+    from envs.sensor import EXPLORED, OBSTACLE
+    model = policy("lite2d_frontier", 48)
+    rng = np.random.default_rng(11)
+    maps = np.asarray(random_maps(rng, 48)).copy()
+    for k in (0, 4):          # mostly explored free space, so the edges are a sparse set
+        maps[k + 1] = rng.random((48, 48)) < 0.8
+        maps[k] = rng.random((48, 48)) < 0.1
+    edges = [reference.frontier_edges(maps[k + 1] * EXPLORED | maps[k] * OBSTACLE) for k in (0, 4)]
+    assert all(0 < e.sum() < e.size // 2 for e in edges)
+    ten = np.concatenate([maps, np.stack(edges).astype(np.uint8)])
+    feats = jax.jit(model.features)(jnp.asarray(maps))
+    np.testing.assert_allclose(feats, jax.jit(pol.Lite2D._features_of)(model.cnn, jnp.asarray(ten)),
+                               rtol=1e-5, atol=1e-6)
+    ten[8:] = 0
+    assert not np.allclose(feats, jax.jit(pol.Lite2D._features_of)(model.cnn, jnp.asarray(ten)), atol=1e-4)
 
 
 def test_vmap_equals_per_example():
