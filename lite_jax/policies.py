@@ -1,7 +1,8 @@
 """Exploration policies pi_theta(a_t | o_t): LITE-2D (paper V-B), its ablations, and ANS Global.
 
 Every policy maps ONE observation to (head, log_std [2], value []), head the mean [2] of a
-``SquashedNormal`` (every policy but lite2d_mixture) or the patch logits [P^2] of a ``PatchMixture``:
+``SquashedNormal`` (every policy but the mixtures, lite2d_*mixture) or the patch logits [P^2] of a
+``PatchMixture``:
   maps:        uint8 [8, L, L] in {0, 1}: local (obstacle, explored, position, trail), then the same
                four of the observed G x G global map max-pooled to L x L (envs.world.Observation);
                cast to the parameters' dtype (float32).
@@ -168,7 +169,7 @@ class Lite2D:
     belief, derived from the 8 maps inside the policy (its input is unchanged), so the goal branch
     need not find one-cell frontiers in the explored channels itself.
     """
-    cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8] -> [P, P, C]
+    cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8 (+2)] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
     pos_embed: jax.Array | None  # learnable positional embedding [P^2, d]
     blocks: tuple          # transformer encoder (TransformerBlock x depth)
