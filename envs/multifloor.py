@@ -40,7 +40,7 @@ from envs.building import STAIR, building_boxes, generate_building, mjx_scene, s
 from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
 from envs.floor import EXPLORABLE
 from envs.procedural import floor_key
-from envs.pytree import pytree_dataclass, replace
+from envs.pytree import lazy_cond, pytree_dataclass, replace
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvState, World, WorldConfig
 from lite_jax.topology import (EXPLORING_FLOOR, GOING_TO_STAIR, ON_STAIR, FloorStairTopology,
@@ -210,7 +210,7 @@ class MultiFloorWorld:
         ws = replace(ws, belief=kept | topo.belief[f] | frame_map)
         goal, stop = self.fst.choose_goal(topo, ws.goal)
         switch = (topo.state != topo0.state) & (topo.state != EXPLORING_FLOOR)
-        ws = jax.lax.cond(switch, lambda w: self._aim(w, topo, goal), lambda w: w, ws)
+        ws = lazy_cond(switch, lambda w: self._aim(w, topo, goal), lambda w: w, ws)
         done_frame = jnp.where(stop & (state.done_frame < 0), ws.frame, state.done_frame)
         return replace(state, world=ws, topo=topo, done_frame=done_frame,
                        done=stop | (ws.frame >= state.budget))

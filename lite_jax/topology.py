@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import frontier
-from envs.pytree import pytree_dataclass, replace
+from envs.pytree import lazy_cond, pytree_dataclass, replace
 from envs.sensor import EXPLORED
 
 CLIMB_WINDOW = 200   # cells (10 m) round a climbed stair's centre where its goal is looked for
@@ -717,7 +717,7 @@ class FloorStairTopology:
                            entrance=jnp.where(fresh, 1.0, topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s]))),
                            climb_map=topo.climb_map & ~refit)
 
-        return jax.lax.cond(may, grow, lambda t: t, topo)
+        return lazy_cond(may, grow, lambda t: t, topo)   # rare: batched, a select would run it every frame
 
     def _grow_climbed(self, topo, stair_obs, stair_z, on_floor):
         """OnStair: the stair being climbed is refitted to the cells seen of it, those of the floor
@@ -734,7 +734,7 @@ class FloorStairTopology:
         floor: at the foot the floor's stair map refits it (``_grow_edges``), one component per
         stair, where the strip of a part seen skewed would reach across a stair beside it."""
         on = (topo.state == ON_STAIR) & (topo.stair >= 0) & ~on_floor
-        return jax.lax.cond(on, lambda t: self._refit_climbed(t, stair_obs, stair_z), lambda t: t, topo)
+        return lazy_cond(on, lambda t: self._refit_climbed(t, stair_obs, stair_z), lambda t: t, topo)
 
     def _refit_climbed(self, topo, stair_obs, stair_z):
         c = self.config

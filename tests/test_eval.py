@@ -18,6 +18,7 @@ from lite_jax import report
 from lite_jax.rollout import random_goals, run_episodes
 
 TINY = WorldConfig(L=48, M=96, episode_frames=100)       # 4 decisions
+SWEPT = ("random", "nearest_frontier", "rh_nbv")
 
 
 def room(h, w, start, pillar=False):
@@ -35,11 +36,13 @@ def rooms():
 
 @pytest.fixture(scope="module")
 def tiny_sweep():
-    """Every baseline on two small rooms (the whole room fits the local map), both recorded, with
-    the goal trace against Nearest Frontier."""
+    """Three baselines (random goals, a frontier explorer, a view planner; each compiles its own
+    episode program, and the other baselines finish a corridor in test_explorers) on two small rooms
+    (the whole room fits the local map), both recorded, with the goal trace against Nearest Frontier."""
     world = World(TINY)
     ds = ev.Dataset("rooms", world, rooms(), "hand-built")
-    rows, curves, speed, videos, traces = ev.sweep(list(ev.BASELINES.values()), [ds], [0], n_video=2,
+    methods = [ev.BASELINES[m] for m in SWEPT]
+    rows, curves, speed, videos, traces = ev.sweep(methods, [ds], [0], n_video=2,
                                                    trace="nearest_frontier")
     return SimpleNamespace(world=world, rows=rows, curves=curves, speed=speed, videos=videos, traces=traces)
 
@@ -54,7 +57,7 @@ def hand_metrics(cells, snaps, ends, cfg):
     return cr, ca, ca / path if path > 0 else 0.0, cr > cfg.success_coverage
 
 
-def test_each_baseline_covers_a_small_room(tiny_sweep):
+def test_each_swept_baseline_covers_a_small_room(tiny_sweep):
     t = tiny_sweep
     for label, _, j, cells, snaps, ends in t.videos:
         cr = hand_metrics(cells, snaps, ends, t.world.config)[0]
@@ -93,7 +96,7 @@ def test_goal_trace_against_nearest_frontier(tiny_sweep):
     """Nearest Frontier's own goals are the expert's, on frontier cells; random goals are not. Every
     decision of every episode until its end is counted (frozen metrics are not)."""
     by = {r["method"]: r for r in tiny_sweep.traces}
-    assert set(by) == {label for label, _ in ev.BASELINES.values()}
+    assert set(by) == {ev.BASELINES[m][0] for m in SWEPT}
     nf, rnd = by["Nearest Frontier"], by["Random goals"]
     for r in by.values():
         assert r["expert"] == "nearest_frontier" and 0 < r["compared"] <= r["decisions"] <= 2 * 4
@@ -174,9 +177,9 @@ def test_csv_and_json_parse_back(tmp_path):
 def test_figure3_and_video_are_readable(tiny_sweep, tmp_path):
     report.write_png(tmp_path / "f.png", report.figure3(tiny_sweep.curves))
     img = cv2.imread(str(tmp_path / "f.png"))
-    assert img.shape == (340 + 24 * 2 + 12, 2 * 520, 3)
+    assert img.shape == (340 + 24 * 1 + 12, 2 * 520, 3)      # one legend row of three methods
     panels = img[:340]
-    for colour in report.COLOURS[:4]:               # every method's curve is drawn in both panels
+    for colour in report.COLOURS[:len(SWEPT)]:      # every method's curve is drawn in both panels
         hit = np.all(panels == colour, axis=-1)
         assert hit[:, :520].sum() > 20 and hit[:, 520:].sum() > 20, colour
     label, _, j, cells, snaps, ends = tiny_sweep.videos[1]

@@ -19,18 +19,28 @@ def corridor_floor():
     return fl.make_floor(occ, np.zeros_like(occ), (15, 8), M=240)
 
 
-@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv, random_frontier])
-def test_frontier_baselines_finish_a_corridor(make):
-    world = World(WorldConfig(L=120, M=240, episode_frames=400, success_coverage=1.0))
+CORRIDOR_WORLD = World(WorldConfig(L=120, M=240, episode_frames=400, success_coverage=1.0))
+
+
+def corridor_episodes(make):
     params = EnvParams.from_floors(fl.stack_floors([corridor_floor()] * 2))
-    ids = jnp.arange(2)
-    info, curve = jax.jit(lambda k: run_episodes(world, params, make(world), k, ids))(jax.random.PRNGKey(0))
+    choose = make(CORRIDOR_WORLD)
+    return jax.jit(lambda k: run_episodes(CORRIDOR_WORLD, params, choose, k, jnp.arange(2)))(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def corridor_random_cr():
+    return float(np.asarray(corridor_episodes(lambda w: random_goals(w.config.L))[0]["coverage_ratio"]).mean())
+
+
+@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv, random_frontier])
+def test_frontier_baselines_finish_a_corridor(make, corridor_random_cr):
+    info, curve = corridor_episodes(make)
     cr = np.asarray(info["coverage_ratio"])
     # 7 m at 0.25 m per frame needs ~30 forward frames plus turns; 16 decisions are plenty
     assert np.all(cr > 0.97), cr
     assert np.all(np.diff(np.asarray(curve), axis=0) >= -1e-6)   # coverage never drops
-    rnd, _ = jax.jit(lambda k: run_episodes(world, params, random_goals(120), k, ids))(jax.random.PRNGKey(0))
-    assert cr.mean() >= float(np.asarray(rnd["coverage_ratio"]).mean())
+    assert cr.mean() >= corridor_random_cr
 
 
 def test_eval_cli_errors_are_clear(tmp_path):

@@ -126,3 +126,32 @@ def test_coarse_blocked_matches_numpy():
     offs = fl.disk_offsets(1.8)
     assert np.array_equal(np.asarray(planner.coarse_blocked(jnp.asarray(obst), 2, offs)),
                           ref.coarse_blocked(obst, 2, offs))
+
+
+def test_lazy_cond_equals_cond_and_stays_a_branch_under_vmap():
+    """envs.pytree.lazy_cond: lax.cond's values on random batches (branches closing over batched
+    values, nested vmap, an unbatched predicate), and under vmap a cond on any(pred) is left in the
+    program, where vmap turns lax.cond into a select of both branches."""
+    from envs.pytree import lazy_cond
+    rng = np.random.default_rng(0)
+
+    def branches(cond):
+        return lambda p, x, z, i: cond(p, lambda x: (x * z + i, i, jnp.sin(x)), lambda x: (x + z, 2 * i, x), x)
+
+    lazy, plain = branches(lazy_cond), branches(jax.lax.cond)
+    for p in (rng.random(5) < 0.4, np.zeros(5, bool), np.ones(5, bool)):
+        x, z, i = rng.normal(size=(5, 3)), rng.normal(size=5)[:, None], rng.integers(-9, 9, 5)[:, None]
+        args = tuple(jnp.asarray(a) for a in (p, x, z, i))
+        for got, want in zip(jax.jit(jax.vmap(lazy))(*args), jax.jit(jax.vmap(plain))(*args)):
+            np.testing.assert_array_equal(got, want)
+        nested = jax.vmap(jax.vmap(lazy, (0, 0, None, None)), (0, 0, None, None))
+        for got, want in zip(nested(args[0].reshape(5, 1), args[1][:, None], z[0], i[0]),
+                             jax.vmap(jax.vmap(plain, (0, 0, None, None)), (0, 0, None, None))(
+                                 args[0].reshape(5, 1), args[1][:, None], z[0], i[0])):
+            np.testing.assert_array_equal(got, want)
+        for got, want in zip(jax.vmap(lambda x: lazy(bool(p[0]), x, 2.0, 3))(args[1]),
+                             jax.vmap(lambda x: plain(bool(p[0]), x, 2.0, 3))(args[1])):
+            np.testing.assert_array_equal(got, want)
+    args = (jnp.zeros(5, bool), jnp.zeros((5, 3)), jnp.zeros((5, 1)), jnp.zeros((5, 1), jnp.int32))
+    prims = lambda f: {e.primitive.name for e in jax.make_jaxpr(jax.vmap(f))(*args).jaxpr.eqns}
+    assert "cond" in prims(lazy) and "cond" not in prims(plain)
