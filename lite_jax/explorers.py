@@ -91,13 +91,42 @@ def snap_label(snap, bias):
     return f" + goal-biased NF snap (A={bias:g})" if bias is not None else " + frontier snap" if snap else ""
 
 
-def with_fallback(target, L):
-    """``choose(key, obs)`` of a per-observation ``target(maps) -> (goal [2], found)``: a uniform
-    random goal in the local map where no target is found."""
+def with_fallback(target, L, fallback=None):
+    """``choose(key, obs)`` of a per-observation ``target(maps) -> (goal [2], found)``: where no
+    target is found, ``fallback(key, obs)``'s goal (an explorer), by default a uniform random goal
+    in the local map."""
     def choose(key, obs):
         goal, found = jax.vmap(target)(obs.maps)
+        if fallback is not None:
+            return jnp.where(found[:, None], goal, fallback(key, obs))
         keys = jax.random.split(key, obs.orientation.shape[0])
         return jnp.where(found[:, None], goal, jax.vmap(lambda k: _fallback(k, L))(keys))
+    return choose
+
+
+def global_frontier_goal(world):
+    """``choose(key, obs)``: towards the frontier edge pixel of the pooled global map (its
+    obstacle and explored channels) nearest the agent in a straight line, of those outside the
+    local map, clipped to the local map (the planner takes the agent to its border that way); a
+    uniform random goal where there is none. Nearest Frontier's fallback in
+    ``nearest_frontier_global`` (beyond the paper)."""
+    c = world.config
+    L = c.L
+    k = c.observed_global // L
+
+    def one(key, maps, window, global_window):
+        f = frontier.edges_of(maps[5] > 0, maps[4] > 0)
+        i = jnp.arange(L, dtype=jnp.float32) * k + k / 2
+        r, col = global_window[0] + i[:, None], global_window[1] + i[None, :]   # global cells
+        outside = (r < window[0]) | (r >= window[0] + L) | (col < window[1]) | (col >= window[1] + L)
+        d = jnp.where(f & outside, (r - window[0] - L / 2) ** 2 + (col - window[1] - L / 2) ** 2, jnp.inf)
+        j = jnp.argmin(d.reshape(-1))
+        goal = jnp.stack([col[0, j % L] - window[1], r[j // L, 0] - window[0]])
+        return jnp.where(jnp.isfinite(d.reshape(-1)[j]), jnp.clip(goal, 0.5, L - 0.5), _fallback(key, L))
+
+    def choose(key, obs):
+        keys = jax.random.split(key, obs.orientation.shape[0])
+        return jax.vmap(one)(keys, obs.maps, obs.window, obs.global_window)
     return choose
 
 
@@ -136,6 +165,13 @@ def nearest_frontier_target(world, min_dist_m=0.5, min_region_m=None, sweeps=Non
 def nearest_frontier(world, **kw):
     """Nearest Frontier (``nearest_frontier_target``) as an explorer."""
     return with_fallback(nearest_frontier_target(world, **kw), world.config.L)
+
+
+def nearest_frontier_global(world, **kw):
+    """Nearest Frontier that, where its local map holds no frontier it can reach, heads for the
+    global map's nearest frontier (``global_frontier_goal``) instead of a random goal (beyond the
+    paper: the explorer that the global channels could teach LITE-2D)."""
+    return with_fallback(nearest_frontier_target(world, **kw), world.config.L, global_frontier_goal(world))
 
 
 def utility_frontier_target(world, lam=None, sensor_range_m=None, sweeps=None):
@@ -285,6 +321,7 @@ def random_global(world):
 BASELINES = {
     "random": ("Random goals", _random),
     "nearest_frontier": ("Nearest Frontier", nearest_frontier),
+    "nearest_frontier_global": ("Nearest Frontier + global fallback", nearest_frontier_global),
     "utility_frontier": ("Utility Frontier", utility_frontier),
     "rh_nbv": ("RH-NBV", rh_nbv),
     "random_global": ("Random global goals", random_global),

@@ -137,6 +137,52 @@ def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
     assert hist.min() > 0.7 * B / 16, hist                     # uniform over the whole map
 
 
+def global_frontier_goal_np(maps, window, global_window, L, k):
+    """numpy reference: the pooled global map's frontier edge pixel nearest the agent outside the
+    local window, as a local (x, y) goal clipped to the window; None where there is none."""
+    known, obst = maps[5] > 0, maps[4] > 0
+    p = np.pad(known, 1, constant_values=True)
+    edge = known & ~obst & ~(p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:])
+    best, goal = np.inf, None
+    for i, j in zip(*np.nonzero(edge)):
+        r, c = global_window[0] + i * k + k / 2, global_window[1] + j * k + k / 2
+        if window[0] <= r < window[0] + L and window[1] <= c < window[1] + L:
+            continue
+        d = (r - window[0] - L / 2) ** 2 + (c - window[1] - L / 2) ** 2
+        if d < best:
+            best, goal = d, np.clip([c - window[1], r - window[0]], 0.5, L - 0.5)
+    return goal
+
+
+def test_global_frontier_goal_matches_numpy():
+    """Nearest Frontier's global fallback on random pooled maps and windows: the numpy reference's
+    goal, or a random goal in the local map where no frontier lies outside it."""
+    from envs.world import Observation
+    from lite_jax.explorers import global_frontier_goal
+    world = World(WorldConfig(L=40, M=160))          # the pooled global map: 4 cells per pixel
+    rng, B = np.random.default_rng(0), 12
+    maps = np.zeros((B, 8, 40, 40), np.uint8)
+    for b in range(B):
+        lo, hi = sorted(rng.integers(0, 40, 2))
+        maps[b, 5, lo:hi + 1] = rng.random((hi + 1 - lo, 40)) < 0.9    # explored rows, holes
+        maps[b, 4] = maps[b, 5] & (rng.random((40, 40)) < 0.2)
+    maps[-1, 5] = 1                                    # all known: no frontier
+    window = rng.integers(0, 120, (B, 2)).astype(np.int32)
+    gwin = rng.integers(-20, 20, (B, 2)).astype(np.int32)
+    obs = Observation(maps=jnp.asarray(maps), orientation=jnp.zeros(B, jnp.int32), window=jnp.asarray(window),
+                      global_window=jnp.asarray(gwin))
+    got = np.asarray(jax.jit(global_frontier_goal(world))(jax.random.PRNGKey(0), obs))
+    found = 0
+    for b in range(B):
+        want = global_frontier_goal_np(maps[b], window[b], gwin[b], 40, 4)
+        if want is None:
+            assert np.all((got[b] >= 0) & (got[b] <= 40)), got[b]
+        else:
+            found += 1
+            np.testing.assert_allclose(got[b], want, atol=1e-4, err_msg=str(b))
+    assert 6 <= found < B
+
+
 # --- numpy references of the frontier baselines' goals ---------------------------------------------
 def geodesic_np(belief, world, sweeps):
     """explorers.geodesic_from_agent in numpy: the coarse field from the local map's centre."""
