@@ -398,6 +398,9 @@ def main(argv=None):
     ap.add_argument("--snap-bias", type=float, metavar="A",
                     help="learned policies' goals pick Nearest Frontier's cell of least path length from "
                     "the agent + A x distance from the goal (cells; beyond the paper, RESULTS.md)")
+    ap.add_argument("--global-fallback", action="store_true",
+                    help="with --snap or --snap-bias: a goal with no frontier to snap to in the local map "
+                    "heads for the global map's nearest frontier (as nearest_frontier_global; beyond the paper)")
     ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
                     help="also compare every method's goals with EXPERT's on the method's own observations "
                          f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
@@ -426,6 +429,8 @@ def main(argv=None):
         fail(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
     if a.snap and a.snap_bias is not None:
         fail("--snap and --snap-bias are two snaps: give one")
+    if a.global_fallback and not (a.snap or a.snap_bias is not None):
+        fail("--global-fallback is the snap's fallback: give --snap or --snap-bias too")
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES]
     if bad:
@@ -451,9 +456,10 @@ def main(argv=None):
     for n in ds_names:
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
-    methods = [baseline(m, a.snap_bias) for m in names] + [
-        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias),
-         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias))
+    methods = [baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
+        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback),
+         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias,
+                                          a.global_fallback))
         for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")

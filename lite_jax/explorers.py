@@ -79,16 +79,26 @@ def snap_goals(world, bias=None):
     return lambda goals, maps: cell(goals, maps)[0]
 
 
-def frontier_snap(choose, world, bias=None):
-    """``choose`` through ``snap_goals``. Not the paper's LITE-2D: a post-process measured in
-    RESULTS.md (the learned goals land metres from a frontier)."""
-    snap = snap_goals(world, bias)
-    return lambda key, obs: snap(choose(key, obs), obs.maps)
+def frontier_snap(choose, world, bias=None, global_fallback=False):
+    """``choose`` through ``snap_goals``; with ``global_fallback``, a goal with no frontier to snap
+    to in the local map becomes ``global_frontier_goal``'s (else it stays). Not the paper's
+    LITE-2D: a post-process measured in RESULTS.md (the learned goals land metres from a frontier)."""
+    if not global_fallback:
+        snap = snap_goals(world, bias)
+        return lambda key, obs: snap(choose(key, obs), obs.maps)
+    cell, elsewhere = jax.vmap(frontier_cell(world, bias)), global_frontier_goal(world)
+
+    def snapped(key, obs):
+        k_goal, k_fallback = jax.random.split(key)
+        goal, found = cell(choose(k_goal, obs), obs.maps)
+        return jnp.where(found[:, None], goal, elsewhere(k_fallback, obs))
+    return snapped
 
 
-def snap_label(snap, bias):
+def snap_label(snap, bias, global_fallback=False):
     """A snapped explorer's row-label suffix ('' for none)."""
-    return f" + goal-biased NF snap (A={bias:g})" if bias is not None else " + frontier snap" if snap else ""
+    label = f" + goal-biased NF snap (A={bias:g})" if bias is not None else " + frontier snap" if snap else ""
+    return label + (" + global fallback" if label and global_fallback else "")
 
 
 def with_fallback(target, L, fallback=None):
@@ -299,11 +309,11 @@ def _random(world):
     return random_goals(world.config.L)
 
 
-def random_frontier(world, bias=None):
+def random_frontier(world, bias=None, global_fallback=False):
     """Uniform random goals through ``snap_goals``: a random frontier region's cell, each likelier
     the more of the local map lies nearest it. The control of ``eval.py --snap`` (what the snap
-    gives without a policy); with ``bias``, of ``--snap-bias``."""
-    return frontier_snap(_random(world), world, bias)
+    gives without a policy); with ``bias``, of ``--snap-bias`` (and ``--global-fallback``)."""
+    return frontier_snap(_random(world), world, bias, global_fallback)
 
 
 def random_global(world):
@@ -332,10 +342,11 @@ EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": util
 TABLE_METHODS = ("random", "nearest_frontier", "utility_frontier", "rh_nbv")   # eval.py's default
 
 
-def baseline(name, snap_bias=None):
+def baseline(name, snap_bias=None, global_fallback=False):
     """(label, make) of ``BASELINES[name]``; ``random_frontier`` takes the learned policies'
-    ``snap_bias`` (it is that snap's control: the snap without a policy)."""
+    ``snap_bias`` and ``global_fallback`` (it is that snap's control: the snap without a policy)."""
     label, make = BASELINES[name]
-    if name == "random_frontier" and snap_bias is not None:
-        return label + snap_label(False, snap_bias), lambda world: make(world, snap_bias)
+    if name == "random_frontier" and (snap_bias is not None or global_fallback):
+        return (label + snap_label(snap_bias is None, snap_bias, global_fallback),
+                lambda world: make(world, snap_bias, global_fallback))
     return label, make

@@ -55,6 +55,8 @@ def test_eval_cli_errors_are_clear(tmp_path):
         ev.main(["--snap-bias", "-1", "--floors", "1"])
     with pytest.raises(SystemExit, match="--snap and --snap-bias are two snaps"):
         ev.main(["--snap", "--snap-bias", "1", "--floors", "1"])
+    with pytest.raises(SystemExit, match="--global-fallback is the snap's fallback"):
+        ev.main(["--global-fallback", "--floors", "1"])
 
 
 def test_nearest_frontier_skips_regions_smaller_than_the_robot():
@@ -181,6 +183,32 @@ def test_global_frontier_goal_matches_numpy():
             found += 1
             np.testing.assert_allclose(got[b], want, atol=1e-4, err_msg=str(b))
     assert 6 <= found < B
+
+
+def test_snap_with_global_fallback_keeps_the_snap_where_the_local_map_has_a_frontier():
+    """frontier_snap(global_fallback=True) (eval.py --snap-bias A --global-fallback): the snapped
+    goal where the local map has a frontier; where it has none, global_frontier_goal's (the raw
+    goal without the fallback)."""
+    from envs.world import Observation
+    from lite_jax.explorers import frontier_snap, global_frontier_goal, snap_goals
+    world = World(WorldConfig(L=40, M=160))
+    maps = np.zeros((2, 8, 40, 40), np.uint8)
+    maps[:, 1] = 1                                   # env 0: its local map all known, no frontier
+    maps[1, 1, :, 30:] = 0                           # env 1: unknown beyond column 30
+    maps[:, 5, :, :12] = 1                           # the pooled global map: a frontier at pixel column 11
+    obs = Observation(maps=jnp.asarray(maps), orientation=jnp.zeros(2, jnp.int32),
+                      window=jnp.array([[60, 60], [60, 60]], jnp.int32), global_window=jnp.zeros((2, 2), jnp.int32))
+    raw = jnp.array([[20.0, 20.0], [20.0, 20.0]])
+    key = jax.random.PRNGKey(0)
+    for bias in (None, 0.3):
+        got = np.asarray(frontier_snap(lambda k, o: raw, world, bias, global_fallback=True)(key, obs))
+        plain = np.asarray(snap_goals(world, bias)(raw, obs.maps))
+        elsewhere = np.asarray(global_frontier_goal(world)(key, obs))
+        np.testing.assert_array_equal(plain[0], raw[0])                   # no frontier: the goal stays
+        np.testing.assert_allclose(got[0], elsewhere[0])                  # ... or heads for the global one
+        np.testing.assert_allclose(elsewhere[0], [0.5, 18.0])    # west (pixel column 11: cell 46), row 78
+        np.testing.assert_array_equal(got[1], plain[1])
+        assert abs(plain[1][0] - 29.5) < 1.5                              # the frontier at column 29
 
 
 # --- numpy references of the frontier baselines' goals ---------------------------------------------
