@@ -105,12 +105,13 @@ def with_fallback(target, L, fallback=None):
     """``choose(key, obs)`` of a per-observation ``target(maps) -> (goal [2], found)``: where no
     target is found, ``fallback(key, obs)``'s goal (an explorer), by default a uniform random goal
     in the local map."""
+    def uniform(key, obs):
+        return jax.vmap(lambda k: _fallback(k, L))(jax.random.split(key, obs.orientation.shape[0]))
+    fallback = fallback or uniform
+
     def choose(key, obs):
         goal, found = jax.vmap(target)(obs.maps)
-        if fallback is not None:
-            return jnp.where(found[:, None], goal, fallback(key, obs))
-        keys = jax.random.split(key, obs.orientation.shape[0])
-        return jnp.where(found[:, None], goal, jax.vmap(lambda k: _fallback(k, L))(keys))
+        return jnp.where(found[:, None], goal, fallback(key, obs))
     return choose
 
 

@@ -142,9 +142,7 @@ def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
 def global_frontier_goal_np(maps, window, global_window, L, k):
     """numpy reference: the pooled global map's frontier edge pixel nearest the agent outside the
     local window, as a local (x, y) goal clipped to the window; None where there is none."""
-    known, obst = maps[5] > 0, maps[4] > 0
-    p = np.pad(known, 1, constant_values=True)
-    edge = known & ~obst & ~(p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:])
+    edge = ref.frontier_edges((maps[5] * EXPLORED) | (maps[4] * OBSTACLE))
     best, goal = np.inf, None
     for i, j in zip(*np.nonzero(edge)):
         r, c = global_window[0] + i * k + k / 2, global_window[1] + j * k + k / 2
