@@ -401,6 +401,9 @@ def main(argv=None):
     ap.add_argument("--global-fallback", action="store_true",
                     help="with --snap or --snap-bias: a goal with no frontier to snap to in the local map "
                     "heads for the global map's nearest frontier (as nearest_frontier_global; beyond the paper)")
+    ap.add_argument("--fallback-for", choices=list(EXPERTS), metavar="EXPERT",
+                    help="learned policies choose only where EXPERT finds no goal, EXPERT elsewhere "
+                    f"({', '.join(EXPERTS)}; as trained with ppo.fallback_for; beyond the paper)")
     ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
                     help="also compare every method's goals with EXPERT's on the method's own observations "
                          f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
@@ -457,9 +460,10 @@ def main(argv=None):
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
     methods = [baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
-        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback),
+        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback)
+         + (f" as {BASELINES[a.fallback_for][0]}'s fallback" if a.fallback_for else ""),
          lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias,
-                                          a.global_fallback))
+                                          a.global_fallback, a.fallback_for or ""))
         for c in checkpoints]
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")

@@ -28,6 +28,7 @@ from envs.pytree import replace
 from envs.world import EnvParams, World
 from lite_jax import checkpoint
 from lite_jax.config import load_config, to_dict
+from lite_jax.explorers import EXPERTS, with_fallback
 from lite_jax.optim import adamw
 from lite_jax.policies import make_policy
 from lite_jax.ppo import init_train_state, make_update, shard_train_state
@@ -145,7 +146,8 @@ def progress(it, total, m):
     done = int(24 * it / total)
     line = (f"[{'#' * done}{'.' * (24 - done)}] {it}/{total}  frames {m['frames']:,}  "
             f"{m['fps']:,.0f} f/s  ep CR {m['episode_coverage']:.3f}  reward {m['reward']:.3f}  "
-            f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.3g}")
+            f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.3g}"
+            + (f"  own {m['own_decisions']:.2f}" if "own_decisions" in m else ""))
     tty = sys.stdout.isatty()
     print(("\r" + line + "\x1b[K") if tty else line, end="\n" if not tty or it == total else "", flush=True)
 
@@ -253,14 +255,17 @@ def main(argv=None):
     ids = jnp.arange(tc.eval_floors)
 
     ev = jax.jit(lambda choose, k: run_episodes(world, val, choose, k, ids), static_argnums=0)
-    cr_policy = float(ev(policy_goals(policy, wc), k_eval)[0]["coverage_ratio"].mean())
-    cr_random = float(ev(random_goals(wc.L), k_eval)[0]["coverage_ratio"].mean())
+    def as_trained(choose):   # ppo.fallback_for: only where that expert finds no goal, as in training
+        return with_fallback(EXPERTS[pc.fallback_for](world), wc.L, choose) if pc.fallback_for else choose
+    cr_policy = float(ev(as_trained(policy_goals(policy, wc)), k_eval)[0]["coverage_ratio"].mean())
+    cr_random = float(ev(as_trained(random_goals(wc.L)), k_eval)[0]["coverage_ratio"].mean())
     verdict = "above" if cr_policy > cr_random else "NOT above"
     summary = {"coverage_policy": cr_policy, "coverage_random": cr_random,
                "frames": int(ts.frames), "seconds": time.perf_counter() - t_start}
     text = json.dumps(summary, indent=2).encode()
     checkpoint.atomic_write(os.path.join(run_dir, "final.json"), lambda f: f.write(text))
-    print(f"held-out val floors ({tc.eval_floors}): {tc.policy} CR {cr_policy:.3f} vs random goals "
+    role = f" as {pc.fallback_for}'s fallback" if pc.fallback_for else ""
+    print(f"held-out val floors ({tc.eval_floors}): {tc.policy}{role} CR {cr_policy:.3f} vs random goals{role} "
           f"CR {cr_random:.3f}: the policy is {verdict} the random-goal explorer")
 
 

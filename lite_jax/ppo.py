@@ -43,6 +43,11 @@ class PPOConfig:
     # >= 0: the goal-biased Nearest Frontier snap instead (explorers.frontier_cell, A = snap_bias);
     # evaluate with --snap-bias A. < 0: none.
     snap_bias: float = -1.0
+    # Learned fallback (not the paper's; off by default): an expert (explorers.EXPERTS) whose goal
+    # the world takes wherever it finds one; the policy's goal elsewhere, and the policy loss counts
+    # only those decisions (the value learns the mixed explorer's return). Evaluate with
+    # --fallback-for NAME.
+    fallback_for: str = ""
 
     def __post_init__(self):
         from lite_jax.explorers import EXPERTS
@@ -52,6 +57,12 @@ class PPOConfig:
         if self.imitate and self.imitate_frames <= 0:
             raise ValueError(f"PPOConfig.imitate_frames: must be > 0 with imitate={self.imitate!r} "
                              f"(got {self.imitate_frames})")
+        if self.fallback_for and self.fallback_for not in EXPERTS:
+            raise ValueError(f"PPOConfig.fallback_for: unknown expert {self.fallback_for!r}; valid: '' (none), "
+                             + ", ".join(EXPERTS))
+        if self.fallback_for and self.imitate:
+            raise ValueError(f"PPOConfig.imitate: {self.imitate!r} with fallback_for={self.fallback_for!r}: "
+                             "the expert's goals are not the policy's decisions; give one")
         if self.snap and self.snap_bias >= 0:
             raise ValueError(f"PPOConfig.snap_bias: {self.snap_bias} with snap=True: two snaps, give one")
         if not self.snap_bias < float("inf"):
@@ -128,6 +139,11 @@ def make_update(world, optimiser, cfg, mesh=None):
         from lite_jax.explorers import EXPERTS
         expert = jax.vmap(EXPERTS[cfg.imitate](world))
 
+    fallback_for = None
+    if cfg.fallback_for:
+        from lite_jax.explorers import EXPERTS
+        fallback_for = jax.vmap(EXPERTS[cfg.fallback_for](world))
+
     snap = None
     if cfg.snap or cfg.snap_bias >= 0:
         from lite_jax import explorers
@@ -144,12 +160,18 @@ def make_update(world, optimiser, cfg, mesh=None):
             goal = goal_action(ts.policy, u, obs, world.config)
             if snap is not None:
                 goal = snap(goal, obs.maps)
+            own = None
+            if fallback_for is not None:   # the expert's goal where it finds one; the policy's elsewhere
+                g, found = fallback_for(obs.maps)
+                goal, own = jnp.where(found[:, None], g, goal), ~found
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
                       goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
+            if own is not None:
+                tr["own"] = own
             if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
                 g, tr["expert_found"] = expert(obs.maps)
                 tr["u_expert"] = dist.sample_of_goal(g, L)
@@ -160,17 +182,21 @@ def make_update(world, optimiser, cfg, mesh=None):
     def loss_fn(policy, batch, imitate_coef):
         head, log_std, value = evaluate(policy, batch["obs"])
         dist = goal_distribution(policy)
+        own = batch.get("own")
+
+        def avg(x):   # over the policy's own decisions (all, without fallback_for); pmean'd: every device's
+            return x.mean() if own is None else (own * x).sum() / jnp.maximum(pmean(own.sum()), 1.0)
         logp = dist.log_prob(head, log_std, batch["u"])
         ratio = jnp.exp(logp - batch["logp"])
         adv = batch["adv"]
-        mu = pmean(adv.mean())   # normalised over the whole minibatch, on every device
-        adv = (adv - mu) / (jnp.sqrt(jnp.maximum(pmean((adv ** 2).mean()) - mu ** 2, 0.0)) + 1e-8)
-        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
+        mu = pmean(avg(adv))   # normalised over the whole minibatch, on every device
+        adv = (adv - mu) / (jnp.sqrt(jnp.maximum(pmean(avg(adv ** 2)) - mu ** 2, 0.0)) + 1e-8)
+        pg = -avg(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
         v_clip = batch["value"] + jnp.clip(value - batch["value"], -cfg.clip_eps, cfg.clip_eps)
         vf = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (v_clip - batch["ret"]) ** 2).mean()
-        ent = dist.entropy(head, log_std).mean()
+        ent = avg(dist.entropy(head, log_std))
         total = pg + cfg.vf_coef * vf - cfg.ent_coef * ent
-        aux = dict(policy_loss=pg, value_loss=vf, entropy=ent, approx_kl=((ratio - 1) - jnp.log(ratio)).mean())
+        aux = dict(policy_loss=pg, value_loss=vf, entropy=ent, approx_kl=avg((ratio - 1) - jnp.log(ratio)))
         if expert is not None:
             found = batch["expert_found"].astype(jnp.float32)
             nll = -jnp.sum(found * dist.log_prob(head, log_std, batch["u_expert"])) / jnp.maximum(found.sum(), 1.0)
@@ -192,6 +218,8 @@ def make_update(world, optimiser, cfg, mesh=None):
                                  "cannot imitate them")
             data.update(u_expert=traj["u_expert"], expert_found=traj["expert_found"])
             imitate_coef = cfg.imitate_coef * jnp.clip(1.0 - ts.frames / float(cfg.imitate_frames), 0.0, 1.0)
+        if fallback_for is not None:
+            data.update(own=traj["own"].astype(jnp.float32))
 
         def epoch(carry, k):
             policy, opt_state = carry
@@ -217,6 +245,8 @@ def make_update(world, optimiser, cfg, mesh=None):
         metrics = {k: pmean(v.mean()) for k, v in aux.items()}
         if expert is not None:
             metrics.update(imitate_coef=imitate_coef, expert_found=pmean(traj["expert_found"].mean()))
+        if fallback_for is not None:   # the share of decisions that were the policy's
+            metrics.update(own_decisions=pmean(traj["own"].mean()))
         # goal_std: the pre-squash std the rollout's goals were sampled with
         metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist", "goal_std")
                         if k in traj})

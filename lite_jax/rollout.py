@@ -85,14 +85,20 @@ def policy_goals(policy, config, std_scale=1.0):
     return choose
 
 
-def learned_goals(policy, world, std_scale=1.0, snap=False, snap_bias=None, global_fallback=False):
+def learned_goals(policy, world, std_scale=1.0, snap=False, snap_bias=None, global_fallback=False,
+                  fallback_for=""):
     """``policy_goals``, optionally through ``explorers.frontier_snap`` (``snap``, or ``snap_bias``
     A: the goal-biased Nearest Frontier; ``global_fallback``: the global map's nearest frontier
-    where the local map has none): eval.py's and the runtime's learned explorer."""
+    where the local map has none), and with ``fallback_for`` (an ``explorers.EXPERTS`` name, as
+    ``ppo.fallback_for``) only where that expert finds no goal: eval.py's and the runtime's
+    learned explorer."""
     choose = policy_goals(policy, world.config, std_scale)
     if snap or snap_bias is not None:
         from lite_jax.explorers import frontier_snap
         choose = frontier_snap(choose, world, snap_bias, global_fallback)
+    if fallback_for:
+        from lite_jax.explorers import EXPERTS, with_fallback
+        choose = with_fallback(EXPERTS[fallback_for](world), world.config.L, choose)
     return choose
 
 

@@ -183,19 +183,25 @@ def test_global_frontier_goal_matches_numpy():
     assert 6 <= found < B
 
 
+def one_with_a_frontier_one_without():
+    """Two observations at L=40, M=160: env 0's local map all known (no frontier), env 1's unknown
+    beyond column 30; both pooled global maps have a frontier at pixel column 11."""
+    from envs.world import Observation
+    maps = np.zeros((2, 8, 40, 40), np.uint8)
+    maps[:, 1] = 1
+    maps[1, 1, :, 30:] = 0
+    maps[:, 5, :, :12] = 1
+    return World(WorldConfig(L=40, M=160)), Observation(
+        maps=jnp.asarray(maps), orientation=jnp.zeros(2, jnp.int32),
+        window=jnp.array([[60, 60], [60, 60]], jnp.int32), global_window=jnp.zeros((2, 2), jnp.int32))
+
+
 def test_snap_with_global_fallback_keeps_the_snap_where_the_local_map_has_a_frontier():
     """frontier_snap(global_fallback=True) (eval.py --snap-bias A --global-fallback): the snapped
     goal where the local map has a frontier; where it has none, global_frontier_goal's (the raw
     goal without the fallback)."""
-    from envs.world import Observation
     from lite_jax.explorers import frontier_snap, global_frontier_goal, snap_goals
-    world = World(WorldConfig(L=40, M=160))
-    maps = np.zeros((2, 8, 40, 40), np.uint8)
-    maps[:, 1] = 1                                   # env 0: its local map all known, no frontier
-    maps[1, 1, :, 30:] = 0                           # env 1: unknown beyond column 30
-    maps[:, 5, :, :12] = 1                           # the pooled global map: a frontier at pixel column 11
-    obs = Observation(maps=jnp.asarray(maps), orientation=jnp.zeros(2, jnp.int32),
-                      window=jnp.array([[60, 60], [60, 60]], jnp.int32), global_window=jnp.zeros((2, 2), jnp.int32))
+    world, obs = one_with_a_frontier_one_without()
     raw = jnp.array([[20.0, 20.0], [20.0, 20.0]])
     key = jax.random.PRNGKey(0)
     for bias in (None, 0.3):
@@ -207,6 +213,23 @@ def test_snap_with_global_fallback_keeps_the_snap_where_the_local_map_has_a_fron
         np.testing.assert_allclose(elsewhere[0], [0.5, 18.0])    # west (pixel column 11: cell 46), row 78
         np.testing.assert_array_equal(got[1], plain[1])
         assert abs(plain[1][0] - 29.5) < 1.5                              # the frontier at column 29
+
+
+def test_a_policy_as_nearest_frontiers_fallback_chooses_only_where_it_finds_no_target():
+    """learned_goals(fallback_for=...) (eval.py --fallback-for, ppo.fallback_for): Nearest
+    Frontier's target where it finds one (env 1), the policy's own goal where not (env 0)."""
+    from lite_jax.explorers import nearest_frontier_target
+    from lite_jax.policies import make_policy
+    from lite_jax.rollout import learned_goals, policy_goals
+    world, obs = one_with_a_frontier_one_without()
+    key = jax.random.PRNGKey(0)
+    policy = make_policy("lite2d", jax.random.PRNGKey(0), 40)
+    got = np.asarray(learned_goals(policy, world, fallback_for="nearest_frontier")(key, obs))
+    own = np.asarray(policy_goals(policy, world.config)(key, obs))
+    target, found = jax.vmap(nearest_frontier_target(world))(obs.maps)
+    assert found.tolist() == [False, True]
+    np.testing.assert_array_equal(got[0], own[0])
+    np.testing.assert_array_equal(got[1], np.asarray(target[1]))
 
 
 # --- numpy references of the frontier baselines' goals ---------------------------------------------

@@ -87,6 +87,51 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
         PPOConfig(imitate="nearest_frontier")
 
 
+def test_ppo_learns_as_the_fallback_of_an_expert(monkeypatch):
+    """ppo.fallback_for: the world takes the expert's goal where it finds one, the policy's
+    elsewhere, and only the policy's decisions enter its loss. An expert that finds every target
+    leaves a zero reward and no policy loss; one that finds the left half's (saying the corner)
+    leaves the policy the right half, where its goals move; one that finds none leaves PPO's update."""
+    from lite_jax import explorers
+    L = 16
+    target = lambda maps: jnp.stack([jnp.argmax(maps[1].max(0)), jnp.argmax(maps[1].max(1))]) + 0.5
+    experts = {"oracle": lambda maps: (target(maps), jnp.bool_(True)),
+               "left": lambda maps: (jnp.array([3.5, 3.5]), target(maps)[0] < L // 2),
+               "nowhere": lambda maps: (jnp.zeros(2), jnp.bool_(False))}
+    for name, e in experts.items():
+        monkeypatch.setitem(explorers.EXPERTS, name, lambda world, e=e: e)
+    env, opt = GoalBandit(), adamw(3e-3, max_grad_norm=1.0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), L, hidden=32)
+
+    def train(iterations, **kw):
+        cfg = PPOConfig(**{**dict(num_envs=32, num_steps=4, epochs=2, minibatches=2, ent_coef=0.0), **kw})
+        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+        update = jax.jit(make_update(env, opt, cfg))
+        ms = []
+        for _ in range(iterations):
+            ts, m = update(ts, None)
+            ms.append({k: float(v) for k, v in m.items()})
+        return ts, ms
+    one = dict(epochs=1, minibatches=1)   # one minibatch step is enough where only the plumbing is tested
+    _, (m,) = train(1, fallback_for="oracle", **one)
+    assert m["reward"] == 0.0 and m["own_decisions"] == 0.0 and m["policy_loss"] == 0.0, m
+    ts, ms = train(10, fallback_for="left")
+    assert 0.3 < np.mean([m["own_decisions"] for m in ms]) < 0.7   # targets are drawn over both halves
+    t = jnp.stack(jnp.meshgrid(jnp.arange(2, L - 2), jnp.arange(2, L - 2)), -1).reshape(-1, 2)
+    obs = jax.vmap(env._obs)(t)
+    mean_x = lambda p: float(jax.nn.sigmoid(jax.vmap(p)(obs.maps, obs.orientation)[0][:, 0]).mean()) * L
+    assert abs(mean_x(policy) - L / 2) < 1 and mean_x(ts.policy) > 0.7 * L, (mean_x(policy), mean_x(ts.policy))
+    ts_none, (m,) = train(1, fallback_for="nowhere", **one)
+    assert m["own_decisions"] == 1.0
+    ts_ppo, _ = train(1, **one)
+    for a, b in zip(jax.tree.leaves(ts_none.policy), jax.tree.leaves(ts_ppo.policy)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="PPOConfig.fallback_for: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
+        PPOConfig(fallback_for="bogus")
+    with pytest.raises(ValueError, match="PPOConfig.imitate: 'nearest_frontier' with fallback_for='nearest_frontier'"):
+        PPOConfig(fallback_for="nearest_frontier", imitate="nearest_frontier", imitate_frames=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class _SnapCfg:       # the GoalBandit's, with a robot one cell across (its lone target cell is a frontier region)
     L: int = 16
