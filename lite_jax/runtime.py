@@ -47,7 +47,7 @@ from envs.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from envs.pytree import replace
 from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
-from lite_jax.explorers import BASELINES
+from lite_jax.explorers import BASELINES, EXPERTS
 from lite_jax.topology import STATES
 
 log = logging.getLogger("lite_jax.runtime")
@@ -87,18 +87,22 @@ class Explorer:
     frame, LABEL_STAIR where a stair is: the simulator's semantic sensor), "geometric"
     (``lite_jax.stairs.GeometricStairs`` on the depth point cloud), "yolo:PATH.onnx" (the paper's
     YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``.
-    ``snap`` / ``snap_bias``: a learned policy's goals through ``explorers.frontier_snap``.
+    ``snap`` / ``snap_bias``: a learned policy's goals through ``explorers.frontier_snap``;
+    ``fallback_for``: its goals only where that expert (``explorers.EXPERTS``) finds none.
     ``max_frames``: the episode's frame budget; ``floor_budget``: ExploringFloor frames on one floor
     before it counts as explored (default: the world's ``episode_frames``)."""
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
-                 origin=None, goal_std_scale=1.0, snap=False, snap_bias=None, seed=0,
+                 origin=None, goal_std_scale=1.0, snap=False, snap_bias=None, fallback_for="", seed=0,
                  topology_config=None, max_frames=2 ** 30, floor_budget=None, jump_m=1.0, depth_scale=1.0):
         if not 0 <= goal_std_scale < float("inf"):
             raise ValueError(f"Explorer: goal_std_scale {goal_std_scale}: expected a finite number >= 0")
         if snap_bias is not None and not 0 <= snap_bias < float("inf"):
             raise ValueError(f"Explorer: snap_bias {snap_bias}: expected a finite number >= 0")
+        if fallback_for and fallback_for not in EXPERTS:
+            raise ValueError(f"Explorer: fallback_for {fallback_for!r}: expected '' (none) or one of "
+                             f"{', '.join(EXPERTS)}")
         if floor_budget is not None:      # ExploringFloor frames on one floor (default: the episode's)
             if not (isinstance(floor_budget, (int, np.integer)) and floor_budget > 0):
                 raise ValueError(f"Explorer: floor_budget {floor_budget!r}: expected a positive integer (frames)")
@@ -111,7 +115,7 @@ class Explorer:
         if policy is not None:
             from lite_jax.rollout import learned_goals
             self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, goal_std_scale,
-                                                                      snap, snap_bias)
+                                                                      snap, snap_bias, fallback_for=fallback_for)
         elif explorer in BASELINES:
             self.explorer_name, choose = explorer, BASELINES[explorer][1](self.mfw.world)
         else:
@@ -461,7 +465,8 @@ def write_video(path, pictures, fps=10):
 
 
 def _explorer_from_args(a, meta):
-    kw = dict(stairs=a.stairs, goal_std_scale=a.goal_std_scale, snap=a.snap, snap_bias=a.snap_bias, seed=a.seed)
+    kw = dict(stairs=a.stairs, goal_std_scale=a.goal_std_scale, snap=a.snap, snap_bias=a.snap_bias,
+              fallback_for=a.fallback_for or "", seed=a.seed)
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
@@ -494,6 +499,9 @@ def main(argv=None):
                     help="the policy's goal moves to the nearest frontier region (not the paper's LITE-2D)")
     rp.add_argument("--snap-bias", type=float, metavar="A", help="the policy's goal picks Nearest Frontier's "
                     "cell of least path + A x distance from the goal (not the paper's LITE-2D)")
+    rp.add_argument("--fallback-for", choices=list(EXPERTS), metavar="EXPERT",
+                    help=f"the policy chooses only where EXPERT ({', '.join(EXPERTS)}) finds no goal, EXPERT "
+                    "elsewhere (as trained with ppo.fallback_for; not the paper's LITE-2D)")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--L", type=int, default=240, help="local map size without a bundle")
     rp.add_argument("--M", type=int, default=480, help="global map size without a bundle")

@@ -135,6 +135,8 @@ def test_unknown_names_are_clear_errors():
         Explorer(WORLD, stairs="magic")
     with pytest.raises(ValueError, match="goal_std_scale -1: expected a finite number >= 0"):
         Explorer(WORLD, goal_std_scale=-1)
+    with pytest.raises(ValueError, match="fallback_for 'nearest': expected '' \\(none\\) or one of nearest_frontier"):
+        Explorer(WORLD, fallback_for="nearest")
 
 
 # --- recordings and the CLI ---------------------------------------------------------------------
