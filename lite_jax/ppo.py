@@ -160,18 +160,17 @@ def make_update(world, optimiser, cfg, mesh=None):
             goal = goal_action(ts.policy, u, obs, world.config)
             if snap is not None:
                 goal = snap(goal, obs.maps)
-            own = None
             if fallback_for is not None:   # the expert's goal where it finds one; the policy's elsewhere
                 g, found = fallback_for(obs.maps)
-                goal, own = jnp.where(found[:, None], g, goal), ~found
+                goal = jnp.where(found[:, None], g, goal)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
             tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
                       goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
-            if own is not None:
-                tr["own"] = own
+            if fallback_for is not None:
+                tr["own"] = ~found
             if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
                 g, tr["expert_found"] = expert(obs.maps)
                 tr["u_expert"] = dist.sample_of_goal(g, L)
