@@ -49,7 +49,7 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
-from lite_jax.explorers import BASELINES, EXPERTS, TABLE_METHODS, baseline, snap_label
+from lite_jax.explorers import BASELINES, EXPERTS, ORACLES, TABLE_METHODS, baseline, snap_label
 from lite_jax.rollout import learned_goals, record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
@@ -367,8 +367,8 @@ def main(argv=None):
                     "or its policy.npz (repeatable: one row each; default: the shipped LITE-2D and "
                     "ANS Global bundles, if --methods is not given either)")
     ap.add_argument("--methods", default=",".join(TABLE_METHODS),
-                    help=f"comma-separated baselines: {', '.join(BASELINES)} (default: %(default)s; "
-                    "checkpoints add theirs)")
+                    help=f"comma-separated baselines: {', '.join(BASELINES)}, or oracles (2D only; they read "
+                    f"the true floor): {', '.join(ORACLES)} (default: %(default)s; checkpoints add theirs)")
     ap.add_argument("--datasets", help=f"comma-separated: {', '.join(PRESETS)} (procedural) or map "
                     "folders (default: small, or the checkpoint's training preset)")
     ap.add_argument("--preset", help="a single procedural data set (as --datasets)")
@@ -435,9 +435,12 @@ def main(argv=None):
     if a.global_fallback and not (a.snap or a.snap_bias is not None):
         fail("--global-fallback is the snap's fallback: give --snap or --snap-bias too")
     names = [m for m in a.methods.split(",") if m]
-    bad = [m for m in names if m not in BASELINES]
+    bad = [m for m in names if m not in BASELINES and m not in ORACLES]
     if bad:
-        fail(f"unknown method {bad[0]!r}; valid: {', '.join(BASELINES)}")
+        fail(f"unknown method {bad[0]!r}; valid: {', '.join(list(BASELINES) + list(ORACLES))}")
+    if a.multi_floor and any(m in ORACLES for m in names):
+        fail(f"--methods {','.join(m for m in names if m in ORACLES)}: an oracle reads a 2D floor's true "
+             "cells; it has no --multi-floor run")
     if a.preset and a.preset not in PRESETS:
         fail(f"unknown preset {a.preset!r}; valid: {', '.join(PRESETS)}")
     try:
@@ -459,7 +462,7 @@ def main(argv=None):
     for n in ds_names:
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
-    methods = [baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
+    methods = [ORACLES[m] if m in ORACLES else baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
         (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback)
          + (f" as {BASELINES[a.fallback_for][0]}'s fallback" if a.fallback_for else ""),
          lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias,

@@ -185,6 +185,40 @@ def nearest_frontier_global(world, **kw):
     return with_fallback(nearest_frontier_target(world, **kw), world.config.L, global_frontier_goal(world))
 
 
+def oracle_frontier_target(world, reveal_m=0.75, path_offset_m=1.0):
+    """Privileged (it reads the true floor; a teacher and an upper bound, never a robot's explorer):
+    of ``nearest_frontier_paths``' candidates, the one with the most explorable cells of the true
+    floor not yet explored within ``reveal_m`` (a square) per path length + ``path_offset_m``:
+    (n + 1) / (path + offset), so with nothing to find it is Nearest Frontier.
+    ``target(maps, state, params) -> (goal, found)``, ``state`` the observation's EnvState."""
+    c = world.config
+    L, h = c.L, round(reveal_m / c.cell_size)
+    offset = path_offset_m / c.cell_size
+    paths = nearest_frontier_paths(world)
+
+    def target(maps, state, params):
+        true = frontier.crop(params.floors.cells[state.floor_id], world.local_top_left(state.pose), L, 0)
+        unexplored = (((true & fl.EXPLORABLE) > 0) & (maps[1] == 0)).astype(jnp.int32)
+        n = jax.lax.reduce_window(unexplored, 0, jax.lax.add, (2 * h + 1, 2 * h + 1), (1, 1), "SAME")
+        p = paths(maps)
+        score = jnp.where(jnp.isfinite(p), (n + 1) / (p + offset), -1.0).reshape(-1)
+        k = jnp.argmax(score)
+        return _cell_to_goal(k, L), score[k] > 0
+    return target
+
+
+def oracle_frontier(world, **kw):
+    """``oracle_frontier_target`` with the global rule's fallback (``nearest_frontier_global``'s),
+    as a privileged explorer: ``choose(key, obs, state, params)``."""
+    target, elsewhere = oracle_frontier_target(world, **kw), global_frontier_goal(world)
+
+    def choose(key, obs, state, params):
+        goal, found = jax.vmap(target, (0, 0, None))(obs.maps, state, params)
+        return jnp.where(found[:, None], goal, elsewhere(key, obs))
+    choose.privileged = True
+    return choose
+
+
 def utility_frontier_target(world, lam=None, sensor_range_m=None, sweeps=None):
     """Kulich et al. (2011) style: the frontier cluster f maximising S(f) = U(f) exp(-lambda C(f)),
     U = unknown cells within the sensor's range of the cluster's centroid (what it could reveal),
@@ -340,6 +374,10 @@ BASELINES = {
 }
 # name: target(maps) -> (goal, found) of a World: the experts PPO can imitate (ppo.imitate)
 EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": utility_frontier_target}
+# name: (label, explorer) that read the true floor, ``choose(key, obs, state, params)``: eval.py's
+# upper bounds (2D only); and target(maps, state, params) -> (goal, found), PPO's privileged experts
+ORACLES = {"oracle_frontier": ("Oracle frontier order (reads the true floor)", oracle_frontier)}
+PRIVILEGED_EXPERTS = {"oracle_frontier": oracle_frontier_target}
 TABLE_METHODS = ("random", "nearest_frontier", "utility_frontier", "rh_nbv")   # eval.py's default
 
 

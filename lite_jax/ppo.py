@@ -32,8 +32,8 @@ class PPOConfig:
     success_continues: bool = False
     # Imitation (not the paper's; off by default): for the first imitate_frames frames the loss adds
     # imitate_coef, falling linearly to 0, times the negative log-likelihood of an expert's goal
-    # (lite_jax.explorers.EXPERTS) in the states of the policy's own rollouts (DAgger's, beta = 0),
-    # where the expert finds one.
+    # (lite_jax.explorers.EXPERTS, or PRIVILEGED_EXPERTS: teachers that read the true floor) in the
+    # states of the policy's own rollouts (DAgger's, beta = 0), where the expert finds one.
     imitate: str = ""
     imitate_coef: float = 1.0
     imitate_frames: int = 0
@@ -50,10 +50,10 @@ class PPOConfig:
     fallback_for: str = ""
 
     def __post_init__(self):
-        from lite_jax.explorers import EXPERTS
-        if self.imitate and self.imitate not in EXPERTS:
+        from lite_jax.explorers import EXPERTS, PRIVILEGED_EXPERTS
+        if self.imitate and self.imitate not in EXPERTS and self.imitate not in PRIVILEGED_EXPERTS:
             raise ValueError(f"PPOConfig.imitate: unknown expert {self.imitate!r}; valid: '' (none), "
-                             + ", ".join(EXPERTS))
+                             + ", ".join(list(EXPERTS) + list(PRIVILEGED_EXPERTS)))
         if self.imitate and self.imitate_frames <= 0:
             raise ValueError(f"PPOConfig.imitate_frames: must be > 0 with imitate={self.imitate!r} "
                              f"(got {self.imitate_frames})")
@@ -135,9 +135,14 @@ def make_update(world, optimiser, cfg, mesh=None):
         return jax.vmap(jax.random.fold_in, (None, 0))(key, first + jnp.arange(n_local))
 
     expert = None
-    if cfg.imitate:
-        from lite_jax.explorers import EXPERTS
-        expert = jax.vmap(EXPERTS[cfg.imitate](world))
+    if cfg.imitate:   # expert(obs, env_state, env_params) -> (goal, found) [B]
+        from lite_jax.explorers import EXPERTS, PRIVILEGED_EXPERTS
+        if cfg.imitate in EXPERTS:
+            target = jax.vmap(EXPERTS[cfg.imitate](world))
+            expert = lambda obs, state, params: target(obs.maps)
+        else:
+            expert = jax.vmap(PRIVILEGED_EXPERTS[cfg.imitate](world), (0, 0, None))
+            expert = lambda obs, state, params, t=expert: t(obs.maps, state, params)
 
     fallback_for = None
     if cfg.fallback_for:
@@ -163,17 +168,18 @@ def make_update(world, optimiser, cfg, mesh=None):
             if fallback_for is not None:   # the expert's goal where it finds one; the policy's elsewhere
                 g, found = fallback_for(obs.maps)
                 goal = jnp.where(found[:, None], g, goal)
+            taught = {}
+            if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
+                g, taught["expert_found"] = expert(obs, env_state, env_params)
+                taught["u_expert"] = dist.sample_of_goal(g, L)
             obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
                 env_keys(k_env), env_state, goal, env_params)
-            tr = dict(obs=obs, u=u, logp=logp, value=value, reward=reward, done=done, success=info["success"],
-                      goal_std=jnp.exp(log_std).mean(-1),
+            tr = dict(taught, obs=obs, u=u, logp=logp, value=value, reward=reward, done=done,
+                      success=info["success"], goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
             if fallback_for is not None:
                 tr["own"] = ~found
-            if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
-                g, tr["expert_found"] = expert(obs.maps)
-                tr["u_expert"] = dist.sample_of_goal(g, L)
             return (env_state, obs2, key), tr
         (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None, T)
         return env_state, obs, key, traj

@@ -14,7 +14,8 @@ def run_episodes(world, env_params, choose_goal, key, floor_ids):
 
 
 def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0, expert=None):
-    """``run_episodes`` keeping every decision: each env's metrics after every decision
+    """``run_episodes`` keeping every decision (``choose_goal`` may be an oracle,
+    ``explorers.ORACLES``, that also reads the states and the floors): each env's metrics after every decision
     ({name: [T, B]}, frozen once its episode has ended) and, for the first ``n_record`` envs, the
     belief, pose, global goal and path length at the reset and after every decision
     ({name: [T + 1, n, ...]}).
@@ -31,6 +32,7 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0, 
     ``episode_frames``) and its metrics freeze there.
     """
     c = world.config
+    privileged = getattr(choose_goal, "privileged", False)   # an oracle: it also reads state, params
     endless = type(world)(dataclasses.replace(
         c, episode_frames=c.episode_frames + c.frames_per_goal, success_coverage=1.0))
     B, T = floor_ids.shape[0], c.decisions_per_episode
@@ -54,7 +56,7 @@ def record_episodes(world, env_params, choose_goal, key, floor_ids, n_record=0, 
     def body(carry, k):
         obs, state, finished, last = carry
         k_goal, k_env = jax.random.split(k)
-        goal = choose_goal(k_goal, obs)
+        goal = choose_goal(k_goal, obs, state, env_params) if privileged else choose_goal(k_goal, obs)
         trace = goal_trace(obs, goal, finished) if expert is not None else {}
         obs, state, _, _, info = jax.vmap(endless.step, (0, 0, 0, None))(
             jax.random.split(k_env, B), state, goal, env_params)

@@ -362,3 +362,57 @@ def test_goal_biased_snap_matches_numpy():
             assert cost[r, c] <= cost.min() + 1e-3, (A, b, got[b], cost[r, c], cost.min())
         picked[A] = got
     assert (picked[0.0] != picked[5.0]).any(axis=1)[:-1].sum() >= 3      # the goal does move the choice
+
+
+def test_oracle_frontier_matches_numpy():
+    """The privileged oracle's goal is, of Nearest Frontier's candidates (the reference planner's
+    paths), the one of most (n + 1) / (path + offset), n the true floor's explorable cells not yet
+    explored within reveal_m of it (a square, clipped to the local map); ties within 1e-4 may go
+    either way. On a true floor with nothing left to explore it is Nearest Frontier's cell; with no
+    frontier it finds none and the explorer takes the global rule's goal."""
+    import collections
+    from lite_jax.explorers import global_frontier_goal, local_belief, oracle_frontier, oracle_frontier_target, robot_cells
+    L, B, M = 48, 7, 240
+    world = World(WorldConfig(L=L, M=M))
+    c = world.config
+    rng = np.random.default_rng(11)
+    maps = random_local_maps(rng, L, B)
+    cells = np.where(rng.random((2, M, M)) < 0.6, fl.EXPLORABLE, 0).astype(np.uint8)
+    cells[1] = 0                                   # floor 1: nothing explorable
+    floors = fl.Floor(cells=jnp.asarray(cells), start=jnp.zeros((2, 2), jnp.int32),
+                      resolution=jnp.full(2, c.cell_size), origin=jnp.zeros((2, 3)))
+    params = EnvParams.from_floors(floors)
+    pose = np.stack([rng.uniform(30, 200, B), rng.uniform(30, 200, B), np.zeros(B)], 1).astype(np.float32)
+    fid = np.array([0, 0, 0, 1, 0, 0, 0], np.int32)
+    State = collections.namedtuple("State", "floor_id pose")
+    state = State(jnp.asarray(fid), jnp.asarray(pose))
+    goal, found = jax.vmap(oracle_frontier_target(world), (0, 0, None))(jnp.asarray(maps), state, params)
+    goal, found = np.asarray(goal), np.asarray(found)
+    h, offset = round(0.75 / c.cell_size), 1.0 / c.cell_size
+    for b in range(B):
+        belief = np.asarray(local_belief(jnp.asarray(maps[b])))
+        d = geodesic_np(belief, world, world.P * 2)
+        f = ref.frontier_regions(ref.frontier_edges(belief), robot_cells(c))
+        cand = f & (d >= 0.5 / c.cell_size) & np.isfinite(d)
+        if not cand.any():
+            assert b == B - 1 and not found[b]
+            continue
+        tl = np.floor(pose[b, :2]).astype(int) - L // 2
+        true = cells[fid[b], tl[0]:tl[0] + L, tl[1]:tl[1] + L]
+        unexplored = (true & fl.EXPLORABLE > 0) & (maps[b, 1] == 0)
+        n = np.array([[unexplored[max(i - h, 0):i + h + 1, max(j - h, 0):j + h + 1].sum() for j in range(L)]
+                      for i in range(L)])
+        score = np.where(cand, (n + 1) / (d + offset), -1.0)
+        r, col = int(goal[b, 1]), int(goal[b, 0])
+        assert found[b] and cand[r, col] and score[r, col] >= score.max() * (1 - 1e-4), (b, score[r, col], score.max())
+        if fid[b] == 1:                            # nothing to find: Nearest Frontier's cell
+            assert abs(d[r, col] - d[cand].min()) <= 1e-3
+    assert (n > 0).any() and fid[-1] == 0
+    obs = collections.namedtuple("Obs", "maps orientation window global_window")(
+        jnp.asarray(maps), jnp.zeros(B, jnp.int32), jnp.zeros((B, 2), jnp.int32), jnp.zeros((B, 2), jnp.int32))
+    key = jax.random.PRNGKey(0)
+    choose = oracle_frontier(world)
+    assert choose.privileged
+    goals = np.asarray(choose(key, obs, state, params))
+    np.testing.assert_array_equal(goals[:-1], goal[:-1])
+    np.testing.assert_array_equal(goals[-1], np.asarray(global_frontier_goal(world)(key, obs))[-1])

@@ -81,6 +81,12 @@ def test_ppo_imitates_an_expert_where_it_finds_a_goal(monkeypatch):
     ts_ppo, _, _ = train(1, **one)
     for a, b in zip(jax.tree.leaves(ts_none.policy), jax.tree.leaves(ts_ppo.policy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a privileged expert (explorers.PRIVILEGED_EXPERTS) reads the state its observation shows: it
+    # finds a goal only where the state's target is the cell the maps light
+    monkeypatch.setitem(explorers.PRIVILEGED_EXPERTS, "teacher", lambda world: lambda maps, state, params: (
+        state.target + 0.5, maps[1, state.target[1], state.target[0]] == 1))
+    _, m, _ = train(1, imitate="teacher", imitate_frames=10 ** 6, **one)
+    assert float(m["expert_found"]) == 1.0 and np.isfinite(float(m["imitation_nll"]))
     with pytest.raises(ValueError, match="PPOConfig.imitate: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
         PPOConfig(imitate="bogus", imitate_frames=1)
     with pytest.raises(ValueError, match="PPOConfig.imitate_frames: must be > 0"):
