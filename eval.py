@@ -52,7 +52,8 @@ from lite_jax.bundle import BundleError, load_any
 from lite_jax.explorers import BASELINES, EXPERTS, ORACLES, TABLE_METHODS, baseline, snap_label
 from lite_jax.rollout import learned_goals, record_episodes
 
-POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_no_attention": "LITE-2D w.o. Attention",
+POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
+                 "lite2d_no_attention": "LITE-2D w.o. Attention",
                  "lite2d_no_orientation": "LITE-2D w.o. Orientation", "ans_global": "ANS Global"}
 SMALL_WORLD = WorldConfig(L=120, M=240, episode_frames=500)   # the CPU default (configs/default.yaml)
 PAPER_WORLD = WorldConfig()                                   # L=240, M=480, 1000 frames
@@ -450,7 +451,7 @@ def main(argv=None):
     over = world_overrides(a.set)
     if a.checkpoint is None:   # the shipped policies join the default sweep
         a.checkpoint = [] if a.methods != ",".join(TABLE_METHODS) else \
-            [str(SHIPPED / n) for n in ("lite2d", "ans_global") if (SHIPPED / n / "bundle.json").exists()]
+            [str(SHIPPED / n) for n in ("lite2d", "lite2d_imitation", "ans_global") if (SHIPPED / n / "bundle.json").exists()]
     checkpoints = load_checkpoints(a.checkpoint)
     if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:
         fail(f"--set L: the checkpoints' policies take L={checkpoints[0].world.L}")
