@@ -8,7 +8,7 @@ from envs import floor as fl
 from envs import reference as ref
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
-from lite_jax.explorers import nearest_frontier, random_frontier, rh_nbv, utility_frontier
+from lite_jax.explorers import nearest_frontier, oracle_frontier, random_frontier, rh_nbv, utility_frontier
 from lite_jax.rollout import random_goals, run_episodes
 
 
@@ -33,8 +33,9 @@ def corridor_random_cr():
     return float(np.asarray(corridor_episodes(lambda w: random_goals(w.config.L))[0]["coverage_ratio"]).mean())
 
 
-@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv, random_frontier])
+@pytest.mark.parametrize("make", [nearest_frontier, utility_frontier, rh_nbv, random_frontier, oracle_frontier])
 def test_frontier_baselines_finish_a_corridor(make, corridor_random_cr):
+    """(And the oracle, which the episodes hand the states and floors.)"""
     info, curve = corridor_episodes(make)
     cr = np.asarray(info["coverage_ratio"])
     # 7 m at 0.25 m per frame needs ~30 forward frames plus turns; 16 decisions are plenty
@@ -57,6 +58,8 @@ def test_eval_cli_errors_are_clear(tmp_path):
         ev.main(["--snap", "--snap-bias", "1", "--floors", "1"])
     with pytest.raises(SystemExit, match="--global-fallback is the snap's fallback"):
         ev.main(["--global-fallback", "--floors", "1"])
+    with pytest.raises(SystemExit, match="--methods oracle_frontier: an oracle reads a 2D floor's true cells"):
+        ev.main(["--multi-floor", "--methods", "nearest_frontier,oracle_frontier", "--buildings", "1"])
 
 
 def test_nearest_frontier_skips_regions_smaller_than_the_robot():
