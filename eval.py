@@ -365,8 +365,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", action="append", default=None,
                     help="a bundle directory (python -m lite_jax.export), a train.py run directory "
-                    "or its policy.npz (repeatable: one row each; default: the shipped LITE-2D and "
-                    "ANS Global bundles, if --methods is not given either)")
+                    "or its policy.npz (repeatable: one row each; default: the shipped LITE-2D, LITE-2D "
+                    "imitation and ANS Global bundles, if --methods is not given either)")
     ap.add_argument("--methods", default=",".join(TABLE_METHODS),
                     help=f"comma-separated baselines: {', '.join(BASELINES)}, or oracles (2D only; they read "
                     f"the true floor): {', '.join(ORACLES)} (default: %(default)s; checkpoints add theirs)")
