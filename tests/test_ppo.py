@@ -373,7 +373,11 @@ def test_every_shipped_config_loads_and_variants_inherit(tmp_path):
     paper = load_config(os.path.join(root, "lite2d.yaml"))
     for path in glob.glob(os.path.join(root, "*.yaml")):
         cfg = load_config(path)
-        if "lite2d" in path or "ans_global" in path:   # the paper's setting, one change at most
+        if "lite2d_imitation" in path:   # the paper's setting, plus the oracle's imitation
+            assert (cfg["world"], cfg["train"].policy) == (paper["world"], "lite2d_mixture"), path
+            assert dataclasses.replace(cfg["ppo"], imitate="", imitate_frames=0) == paper["ppo"], path
+            assert cfg["ppo"].imitate == "oracle_frontier" and cfg["ppo"].imitate_frames > 0
+        elif "lite2d" in path or "ans_global" in path:   # the paper's setting, one change at most
             assert (cfg["world"].L, cfg["world"].M, cfg["ppo"]) == (240, 480, paper["ppo"]), path
     assert load_config(os.path.join(root, "ans_global.yaml"))["train"].policy == "ans_global"
     assert load_config(os.path.join(root, "lite2d_no_frontier.yaml"))["world"].frontier_weight == 0
