@@ -141,8 +141,8 @@ def make_update(world, optimiser, cfg, mesh=None):
             target = jax.vmap(EXPERTS[cfg.imitate](world))
             expert = lambda obs, state, params: target(obs.maps)
         else:
-            expert = jax.vmap(PRIVILEGED_EXPERTS[cfg.imitate](world), (0, 0, None))
-            expert = lambda obs, state, params, t=expert: t(obs.maps, state, params)
+            target = jax.vmap(PRIVILEGED_EXPERTS[cfg.imitate](world), (0, 0, None))
+            expert = lambda obs, state, params: target(obs.maps, state, params)
 
     fallback_for = None
     if cfg.fallback_for:

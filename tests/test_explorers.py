@@ -392,6 +392,7 @@ def test_oracle_frontier_matches_numpy():
     goal, found = jax.vmap(oracle_frontier_target(world), (0, 0, None))(jnp.asarray(maps), state, params)
     goal, found = np.asarray(goal), np.asarray(found)
     h, offset = round(0.75 / c.cell_size), 1.0 / c.cell_size
+    farther = 0   # envs where the true floor moves the choice past Nearest Frontier's cell
     for b in range(B):
         belief = np.asarray(local_belief(jnp.asarray(maps[b])))
         d = geodesic_np(belief, world, world.P * 2)
@@ -410,7 +411,8 @@ def test_oracle_frontier_matches_numpy():
         assert found[b] and cand[r, col] and score[r, col] >= score.max() * (1 - 1e-4), (b, score[r, col], score.max())
         if fid[b] == 1:                            # nothing to find: Nearest Frontier's cell
             assert abs(d[r, col] - d[cand].min()) <= 1e-3
-    assert (n > 0).any() and fid[-1] == 0
+        farther += d[r, col] > d[cand].min() + 1e-3
+    assert farther >= 2
     obs = collections.namedtuple("Obs", "maps orientation window global_window")(
         jnp.asarray(maps), jnp.zeros(B, jnp.int32), jnp.zeros((B, 2), jnp.int32), jnp.zeros((B, 2), jnp.int32))
     key = jax.random.PRNGKey(0)
