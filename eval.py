@@ -9,8 +9,9 @@ Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV an
 from train.py's checkpoints (whose world configuration is used). Data sets: the test splits of the
 procedural presets (small, hm3d at M=480, mp3d at M=720) and folders of real maps (envs.maps).
 Each (method, data set) is compiled once; each seed then runs every floor at once as one batch.
-The run folder gets table.md, table.csv, results.json (rows, curves, episodes/s), figure3.png,
-video-*.gif and, for the ablations, table2.md.
+The run folder gets table.md, table.csv, results.json (rows with their episodes, curves,
+episodes/s), figure3.png, video-*.gif, paired.md (every row against Nearest Frontier, or
+--paired-with's method, episode by episode with standard errors) and, for the ablations, table2.md.
 
   python eval.py --multi-floor --buildings 4 --methods random,nearest_frontier   # Table III
   python eval.py --multi-floor --meshes scans/ --up y      # real buildings (GLB / OBJ / PLY, metres)
@@ -388,6 +389,9 @@ def main(argv=None):
     ap.add_argument("--video", type=int, default=1, help="episodes per method and data set to record")
     ap.add_argument("--table2", action="store_true",
                     help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
+    ap.add_argument("--paired-with", default="nearest_frontier", metavar="METHOD",
+                    help="paired.md compares every row with this baseline's, episode by episode "
+                    "(default: %(default)s; it must be among --methods for the table)")
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
     ap.add_argument("--goal-std-scale", type=float, default=1.0, metavar="S",
                     help="learned policies sample their goals with S x their std (1: as in training)")
@@ -439,6 +443,8 @@ def main(argv=None):
     bad = [m for m in names if m not in BASELINES and m not in ORACLES]
     if bad:
         fail(f"unknown method {bad[0]!r}; valid: {', '.join(list(BASELINES) + list(ORACLES))}")
+    if a.paired_with not in BASELINES:
+        fail(f"--paired-with {a.paired_with!r}: expected a baseline, one of {', '.join(BASELINES)}")
     if a.multi_floor and any(m in ORACLES for m in names):
         fail(f"--methods {','.join(m for m in names if m in ORACLES)}: an oracle reads a 2D floor's true "
              "cells; it has no --multi-floor run")
@@ -500,6 +506,10 @@ def main(argv=None):
         if a.table2 or n_lite >= 2 else None
     if table2:
         report.write_text(os.path.join(out, "table2.md"), table2)
+    pairs = report.paired(rows, BASELINES[a.paired_with][0])
+    paired_md = report.markdown_paired(pairs) if pairs else None
+    if paired_md:
+        report.write_text(os.path.join(out, "paired.md"), paired_md)
     trace_md = report.markdown_goal_trace(traces) if traces else None
     if trace_md:
         report.write_text(os.path.join(out, "goal_trace.md"), trace_md)
@@ -512,7 +522,7 @@ def main(argv=None):
         "argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(), "commit": commit(),
         "datasets": {ds.name: {"floors": ds.params.num_floors, "source": ds.source,
                                "world": dataclasses.asdict(ds.world.config)} for ds in datasets},
-        "seeds": seeds, "rows": rows, "curves": curves, "speed": speed, "wall_s": wall,
+        "seeds": seeds, "rows": rows, "paired": pairs, "curves": curves, "speed": speed, "wall_s": wall,
         **({"goal_trace": traces} if traces else {})}
     report.write_json(os.path.join(out, "results.json"), results)
     if a.rows:
@@ -528,6 +538,8 @@ def main(argv=None):
     print(table, end="")
     if table2:
         print("\nTable II (ablations)\n" + table2, end="")
+    if paired_md:
+        print("\n" + paired_md, end="")
     if trace_md:
         print(f"\nGoal trace against {a.goal_trace} (cells, median (quartiles))\n" + trace_md, end="")
     print(f"{sum(s['episodes'] for s in speed)} episodes in {wall:.0f} s "

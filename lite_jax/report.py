@@ -1,8 +1,10 @@
 """The paper's reports of an evaluation: Tables I and II (Markdown, CSV, JSON), figure 3 (CR and CA
 against frames, one curve per method) and episode videos, drawn with OpenCV, written atomically.
 
-A row is a flat dict: ``method``, ``dataset``, ``episodes`` and, for each metric of the paper
-(CR, CA in m^2, APL in m, SR), its mean over the episodes and ``<metric>_std``.
+A row is a dict: ``method``, ``dataset``, ``episodes`` and, for each metric of the paper (CR, CA
+in m^2, APL in m, SR), its mean over the episodes and ``<metric>_std``; ``per_episode`` keeps each
+metric's episodes (seed-major, then floor: the same order for every method of a sweep), which
+``paired`` compares episode by episode.
 """
 import csv
 import io
@@ -34,7 +36,43 @@ def summarize(method, dataset, cr, ca, apl, success):
     for name, v in zip(METRICS, (cr, ca, apl, success)):
         v = np.asarray(v, np.float64)
         row[name], row[name + "_std"] = float(v.mean()), float(v.std())
+    row["per_episode"] = {name: np.asarray(v, np.float64).ravel().tolist()
+                          for name, v in zip(METRICS, (cr, ca, apl, success))}
     return row
+
+
+def paired(rows, reference):
+    """Each row's difference from the ``reference`` method's row of its data set, episode by
+    episode (same floors, same seeds): per metric the mean difference and its standard error
+    (sample std / sqrt(n)). Far smaller than the std over floors, which the floors' own spread
+    dominates. Rows without a reference row of the same episodes are left out."""
+    ref = {r["dataset"]: r for r in rows if r["method"] == reference}
+    out = []
+    for r in rows:
+        base = ref.get(r["dataset"])
+        if base is None or r is base or r["episodes"] != base["episodes"] or r["episodes"] < 2:
+            continue
+        row = {"method": r["method"], "dataset": r["dataset"], "reference": reference, "episodes": r["episodes"]}
+        for m in METRICS:
+            d = np.asarray(r["per_episode"][m]) - np.asarray(base["per_episode"][m])
+            row[m], row[m + "_se"] = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+        out.append(row)
+    return out
+
+
+def markdown_paired(rows):
+    """``paired``'s rows: mean difference (± its standard error) per metric and data set."""
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    by = {(r["method"], r["dataset"]): r for r in rows}
+    head = ["Method"] + [f"{d} Δ{m}" for d in datasets for m in METRICS]
+    lines = [f"Against {rows[0]['reference']}, episode by episode (± standard error):" if rows else "", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for meth in methods:
+        cells = [f"{by[meth, d][m]:+.{DIGITS[m]}f}(±{by[meth, d][m + '_se']:.{DIGITS[m]}f})"
+                 if (meth, d) in by else "–" for d in datasets for m in METRICS]
+        lines.append("| " + " | ".join([meth] + cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def best(rows, dataset, metric):

@@ -215,13 +215,18 @@ def test_cli_writes_every_output(tmp_path):
     assert res["datasets"][name]["world"]["L"] == 48 and res["datasets"][name]["floors"] == 2
     files = {p.name for p in out.iterdir()}
     slug = ev.slug(name)
-    assert files == {"table.md", "table.csv", "results.json", "figure3.png", "goal_trace.md",
+    assert files == {"table.md", "table.csv", "results.json", "figure3.png", "goal_trace.md", "paired.md",
                      f"video-random-goals-{slug}-0.gif", f"video-nearest-frontier-{slug}-0.gif"}
     saved = json.loads((out / "results.json").read_text())
     assert saved["rows"] == res["rows"] and saved["goal_trace"] == res["goal_trace"]
     assert [(r["method"], r["expert"]) for r in res["goal_trace"]] == \
         [("Random goals", "nearest_frontier"), ("Nearest Frontier", "nearest_frontier")]
     assert "| Nearest Frontier | " + name + " |" in (out / "goal_trace.md").read_text()
+    rnd, nf = res["rows"]                           # the same 4 episodes (2 seeds x 2 floors) in one order
+    assert [len(r["per_episode"]["CR"]) for r in res["rows"]] == [4, 4]
+    assert [(p["method"], p["reference"]) for p in saved["paired"]] == [("Random goals", "Nearest Frontier")]
+    np.testing.assert_allclose(saved["paired"][0]["CR"], rnd["CR"] - nf["CR"], atol=1e-12)
+    assert "| Random goals | " in (out / "paired.md").read_text()
     with open(out / "table.csv") as f:
         assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
     md = (out / "table.md").read_text()
@@ -249,8 +254,30 @@ def test_cli_errors_are_clear(tmp_path):
         ev.main(["--table2", "--methods", "random"])
     with pytest.raises(SystemExit, match="--goal-trace is not used with --multi-floor"):
         ev.main(["--multi-floor", "--goal-trace", "nearest_frontier", "--methods", "random"])
+    with pytest.raises(SystemExit, match="--paired-with 'nope': expected a baseline, one of random, "):
+        ev.main(["--paired-with", "nope", "--methods", "random"])
     with pytest.raises(SystemExit, match="--goal-std-scale -0.5: expected a finite number >= 0"):
         ev.main(["--goal-std-scale", "-0.5", "--methods", "random"])
+
+
+def test_paired_differences_episode_by_episode():
+    """The paired difference's mean and standard error by hand: B is A + 0.1 on every episode but
+    one, so the difference is tiny in error though both rows spread widely over their floors."""
+    a_cr = np.array([0.2, 0.9, 0.5, 0.7])
+    b_cr = a_cr + np.array([0.1, 0.1, 0.1, 0.3])
+    ones = np.ones(4)
+    rows = [report.summarize("A", "d", a_cr, ones, ones, ones), report.summarize("B", "d", b_cr, ones, ones, 0 * ones),
+            report.summarize("C", "e", a_cr, ones, ones, ones),             # no reference on its data set
+            report.summarize("A", "f", a_cr[:3], ones[:3], ones[:3], ones[:3]),
+            report.summarize("B", "f", a_cr, ones, ones, ones)]                # other episodes: left out
+    (p,) = report.paired(rows, "A")
+    assert (p["method"], p["dataset"], p["reference"], p["episodes"]) == ("B", "d", "A", 4)
+    d = np.array([0.1, 0.1, 0.1, 0.3])
+    np.testing.assert_allclose([p["CR"], p["CR_se"]], [0.15, np.sqrt(((d - 0.15) ** 2).sum() / 3) / 2])
+    assert p["CR_se"] < 0.3 * rows[1]["CR_std"]
+    assert (p["SR"], p["SR_se"], p["CA"], p["CA_se"]) == (-1.0, 0.0, 0.0, 0.0)
+    md = report.markdown_paired([p])
+    assert md.startswith("Against A, episode by episode") and "| B | +0.150(±0.050) | +0.0(±0.0) |" in md
 
 
 def test_goal_std_scale_scales_the_pre_squash_noise():
