@@ -87,19 +87,23 @@ class Explorer:
     frame, LABEL_STAIR where a stair is: the simulator's semantic sensor), "geometric"
     (``lite_jax.stairs.GeometricStairs`` on the depth point cloud), "yolo:PATH.onnx" (the paper's
     YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``.
-    ``snap`` / ``snap_bias``: a learned policy's goals through ``explorers.frontier_snap``;
+    ``snap`` / ``snap_bias``: a learned policy's goals through ``explorers.frontier_snap``
+    (``global_fallback``: a goal with no frontier to snap to heads for the global map's nearest);
     ``fallback_for``: its goals only where that expert (``explorers.EXPERTS``) finds none.
     ``max_frames``: the episode's frame budget; ``floor_budget``: ExploringFloor frames on one floor
     before it counts as explored (default: the world's ``episode_frames``)."""
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
-                 origin=None, goal_std_scale=1.0, snap=False, snap_bias=None, fallback_for="", seed=0,
+                 origin=None, goal_std_scale=1.0, snap=False, snap_bias=None, global_fallback=False,
+                 fallback_for="", seed=0,
                  topology_config=None, max_frames=2 ** 30, floor_budget=None, jump_m=1.0, depth_scale=1.0):
         if not 0 <= goal_std_scale < float("inf"):
             raise ValueError(f"Explorer: goal_std_scale {goal_std_scale}: expected a finite number >= 0")
         if snap_bias is not None and not 0 <= snap_bias < float("inf"):
             raise ValueError(f"Explorer: snap_bias {snap_bias}: expected a finite number >= 0")
+        if global_fallback and not (snap or snap_bias is not None):
+            raise ValueError("Explorer: global_fallback is the snap's fallback: give snap or snap_bias too")
         if fallback_for and fallback_for not in EXPERTS:
             raise ValueError(f"Explorer: fallback_for {fallback_for!r}: expected '' (none) or one of "
                              f"{', '.join(EXPERTS)}")
@@ -115,7 +119,8 @@ class Explorer:
         if policy is not None:
             from lite_jax.rollout import learned_goals
             self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, goal_std_scale,
-                                                                      snap, snap_bias, fallback_for=fallback_for)
+                                                                      snap, snap_bias, global_fallback,
+                                                                      fallback_for)
         elif explorer in BASELINES:
             self.explorer_name, choose = explorer, BASELINES[explorer][1](self.mfw.world)
         else:
@@ -466,7 +471,7 @@ def write_video(path, pictures, fps=10):
 
 def _explorer_from_args(a, meta):
     kw = dict(stairs=a.stairs, goal_std_scale=a.goal_std_scale, snap=a.snap, snap_bias=a.snap_bias,
-              fallback_for=a.fallback_for or "", seed=a.seed)
+              global_fallback=a.global_fallback, fallback_for=a.fallback_for or "", seed=a.seed)
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
@@ -499,6 +504,9 @@ def main(argv=None):
                     help="the policy's goal moves to the nearest frontier region (not the paper's LITE-2D)")
     rp.add_argument("--snap-bias", type=float, metavar="A", help="the policy's goal picks Nearest Frontier's "
                     "cell of least path + A x distance from the goal (not the paper's LITE-2D)")
+    rp.add_argument("--global-fallback", action="store_true",
+                    help="with --snap or --snap-bias: a goal with no frontier to snap to heads for the global "
+                    "map's nearest frontier (eval.py --global-fallback; not the paper's LITE-2D)")
     rp.add_argument("--fallback-for", choices=list(EXPERTS), metavar="EXPERT",
                     help=f"the policy chooses only where EXPERT ({', '.join(EXPERTS)}) finds no goal, EXPERT "
                     "elsewhere (as trained with ppo.fallback_for; not the paper's LITE-2D)")

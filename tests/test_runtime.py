@@ -137,6 +137,8 @@ def test_unknown_names_are_clear_errors():
         Explorer(WORLD, goal_std_scale=-1)
     with pytest.raises(ValueError, match="fallback_for 'nearest': expected '' \\(none\\) or one of nearest_frontier"):
         Explorer(WORLD, fallback_for="nearest")
+    with pytest.raises(ValueError, match="global_fallback is the snap's fallback: give snap or snap_bias too"):
+        Explorer(WORLD, global_fallback=True)
 
 
 # --- recordings and the CLI ---------------------------------------------------------------------
@@ -202,10 +204,11 @@ def test_the_runtime_imports_no_training_code():
 
 
 def test_from_bundle_with_the_geometric_stair_detector(recording):
-    """The shipped bundle's world (M=480) and the detector that needs no model, on real frames."""
+    """The shipped bundle's world (M=480) and the detector that needs no model, on real frames;
+    the policy's goals through the goal-biased snap with the global fallback (eval.py's flags)."""
     rec = recording
     ex = Explorer.from_bundle(os.path.join(ROOT, "lite_jax", "bundles", "lite2d"), stairs="geometric",
-                              goal_std_scale=0.0)
+                              goal_std_scale=0.0, snap_bias=0.3, global_fallback=True)
     assert ex.mfw.config.M == 480 and ex.explorer_name == "policy"
     ds = [ex.step(rec["depth"][i], rec["intrinsics"], rec["pose"][i]) for i in range(30)]
     assert not any(d.events for d in ds)
