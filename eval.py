@@ -19,8 +19,9 @@ episodes/s), figure3.png, video-*.gif, paired.md (every row against Nearest Fron
 --multi-floor runs every method inside the floor-stair topology (envs.multifloor) on procedural
 buildings of the held-out split (--split test: keys envs.multifloor.building_key, disjoint from
 train and val by construction), or on the building meshes of --meshes, and writes table3.md /
-table3.csv / table3.json, map-*.png (each floor's final map) and topology-*.png (the final
-floor-stair graph).
+table3.csv / table3.json, paired.md (CR, Steps and SR against Nearest Frontier, or --paired-with's
+method, building episode by building episode), map-*.png (each floor's final map) and
+topology-*.png (the final floor-stair graph).
 """
 import os
 
@@ -322,6 +323,10 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     table = report.markdown3(rows)
     report.write_text(os.path.join(out, "table3.md"), table)
     report.write_text(os.path.join(out, "table3.csv"), report.csv3_text(rows))
+    pairs = report.paired(rows, BASELINES[a.paired_with][0], report.TABLE3_PAIRED)
+    paired_md = report.markdown_paired(pairs, report.TABLE3_PAIRED) if pairs else None
+    if paired_md:
+        report.write_text(os.path.join(out, "paired.md"), paired_md)
     cells, floor_z = np.asarray(batch.cells), np.asarray(batch.floor_z)
     tol = mfw.fst.config.floor_tol_m
     for label, j, t, w in pictures:
@@ -344,9 +349,11 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
                "world": dataclasses.asdict(cfg), "topology": dataclasses.asdict(topo),
                "frames_per_floor": mfw.frames_per_floor, "camera_pitch_deg": mfw.camera_pitch_deg,
                "floors": n_floors.tolist(), "seeds": seeds,
-               "rows": rows, "buildings": per_building, "speed": speed, "wall_s": wall}
+               "rows": rows, "paired": pairs, "buildings": per_building, "speed": speed, "wall_s": wall}
     report.write_json(os.path.join(out, "table3.json"), results)
     print(table, end="")
+    if paired_md:
+        print("\n" + paired_md, end="")
     print(f"{len(methods) * len(seeds) * B} building episodes in {wall:.0f} s "
           f"(compile {sum(s['compile_s'] for s in speed):.0f} s); wrote {out}/")
     return results

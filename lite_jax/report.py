@@ -22,7 +22,8 @@ from lite_jax.topology import STATES
 
 METRICS = ("CR", "CA", "APL", "SR")
 HEADERS = {"CR": "CR↑", "CA": "CA (m²)↑", "APL": "APL (m)↑", "SR": "SR↑"}
-DIGITS = {"CR": 3, "CA": 1, "APL": 3, "SR": 3}       # as printed in the paper's tables
+DIGITS = {"CR": 3, "CA": 1, "APL": 3, "SR": 3, "Steps": 0}   # as printed in the paper's tables
+TABLE3_PAIRED = ("CR", "Steps", "SR")      # Table III's metrics compared per building episode
 # one colour per method (BGR; matplotlib's tab10)
 COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148),
            (75, 86, 140), (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]
@@ -41,36 +42,36 @@ def summarize(method, dataset, cr, ca, apl, success):
     return row
 
 
-def paired(rows, reference):
+def paired(rows, reference, metrics=METRICS):
     """Each row's difference from the ``reference`` method's row of its data set, episode by
     episode (same floors, same seeds): per metric the mean difference and its standard error
     (sample std / sqrt(n)). Far smaller than the std over floors, which the floors' own spread
     dominates. Rows without a reference row of the same episodes are left out."""
-    ref = {r["dataset"]: r for r in rows if r["method"] == reference}
+    ref = {r.get("dataset"): r for r in rows if r["method"] == reference}
     out = []
     for r in rows:
-        base = ref.get(r["dataset"])
-        if base is None or r is base or r["episodes"] != base["episodes"] or r["episodes"] < 2:
+        base, n = ref.get(r.get("dataset")), len(r["per_episode"][metrics[0]])
+        if base is None or r is base or n != len(base["per_episode"][metrics[0]]) or n < 2:
             continue
-        row = {"method": r["method"], "dataset": r["dataset"], "reference": reference, "episodes": r["episodes"]}
-        for m in METRICS:
+        row = {"method": r["method"], "dataset": r.get("dataset"), "reference": reference, "episodes": n}
+        for m in metrics:
             d = np.asarray(r["per_episode"][m]) - np.asarray(base["per_episode"][m])
             row[m], row[m + "_se"] = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
         out.append(row)
     return out
 
 
-def markdown_paired(rows):
+def markdown_paired(rows, metrics=METRICS, digits=DIGITS):
     """``paired``'s rows: mean difference (± its standard error) per metric and data set."""
     datasets = list(dict.fromkeys(r["dataset"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     by = {(r["method"], r["dataset"]): r for r in rows}
-    head = ["Method"] + [f"{d} Δ{m}" for d in datasets for m in METRICS]
+    head = ["Method"] + [f"{d} Δ{m}" if d else f"Δ{m}" for d in datasets for m in metrics]
     lines = [f"Against {rows[0]['reference']}, episode by episode (± standard error):" if rows else "", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for meth in methods:
-        cells = [f"{by[meth, d][m]:+.{DIGITS[m]}f}(±{by[meth, d][m + '_se']:.{DIGITS[m]}f})"
-                 if (meth, d) in by else "–" for d in datasets for m in METRICS]
+        cells = [f"{by[meth, d][m]:+.{digits[m]}f}(±{by[meth, d][m + '_se']:.{digits[m]}f})"
+                 if (meth, d) in by else "–" for d in datasets for m in metrics]
         lines.append("| " + " | ".join([meth] + cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -303,7 +304,10 @@ def summarize_multifloor(method, coverage, n_floors, frames, all_explored, floor
     row = {"method": method, "buildings": int(len(n)), "floors": int(real.sum()),
            "CR": float(cov[real].mean()), "CR_std": float(cov[real].std()),
            "Steps": float(steps.mean()), "Steps_std": float(steps.std()), "SR": float(done.mean()),
-           "floors_reached": float((np.asarray(floors_reached) / n).mean())}
+           "floors_reached": float((np.asarray(floors_reached) / n).mean()),
+           # per building episode, for ``paired(rows, ref, TABLE3_PAIRED)``: CR the mean of its floors
+           "per_episode": {"CR": (np.where(real, cov, 0).sum(1) / n).tolist(), "Steps": steps.tolist(),
+                           "SR": done.astype(np.float64).tolist()}}
     for f in range(cov.shape[1]):
         row[f"CR_floor{f}"] = float(cov[real[:, f], f].mean()) if real[:, f].any() else None
     return row

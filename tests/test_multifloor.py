@@ -258,6 +258,11 @@ def test_table3_rows_and_markdown():
     assert lines[0] == "| Method | CR↑ | Steps↓ | SR↑ | floors reached | CR floor 0 | CR floor 1 | CR floor 2 |"
     assert lines[2].startswith("| A | **0.740**(±0.185) | 200(±100) | **0.500** |")
     assert lines[3].startswith("| B | 0.388(±0.096) | **150**(±0) | **0.500** |") and lines[3].endswith("| – |")
+    (p,) = report.paired([a, b], "A", report.TABLE3_PAIRED)   # per building episode: its floors' mean CR
+    assert (p["method"], p["episodes"]) == ("B", 2)
+    assert (p["CR"], p["CR_se"]) == pytest.approx((np.mean([0.4 - 0.8, 0.375 - 0.7]), 0.075 / 2))
+    assert (p["Steps"], p["Steps_se"], p["SR"], p["SR_se"]) == pytest.approx((-50.0, 100.0, 0.0, 0.0))
+    assert "| Method | ΔCR | ΔSteps | ΔSR |" in report.markdown_paired([p], report.TABLE3_PAIRED)
 
 
 def test_cli_multi_floor_on_building_meshes_writes_every_output(buildings, tmp_path):
