@@ -76,6 +76,58 @@ def markdown_paired(rows, metrics=METRICS, digits=DIGITS):
     return "\n".join(lines) + "\n"
 
 
+def merge_runs(paths):
+    """The rows of several eval.py runs (results.json) of the same episodes, for ``paired`` across
+    runs (e.g. a ``--greedy`` run against the baselines of another): the data sets they share
+    must have the same source (split or files), floors, world and seeds, and a row (method, data set) in two runs the same
+    episodes, else SystemExit names the file and field."""
+    merged, first = {}, {}
+    for path in paths:
+        try:
+            with open(path) as f:
+                run = json.load(f)
+            datasets, seeds, rows = run["datasets"], run["seeds"], run["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"{path}: not an eval.py results.json ({type(e).__name__}: {e})")
+        for name, ds in datasets.items():
+            seen = first.setdefault(name, (path, ds, seeds))
+            for field, mine, theirs in [(k, ds.get(k), seen[1].get(k)) for k in ("source", "floors", "world")] + \
+                    [("seeds", seeds, seen[2])]:
+                if mine != theirs:
+                    raise SystemExit(f"{path}: datasets.{name}.{field} is {mine!r}; expected {theirs!r} as in "
+                                     f"{seen[0]} (not the same episodes)")
+        for r in rows:
+            if "per_episode" not in r:
+                raise SystemExit(f"{path}: row {r.get('method')!r} has no per_episode (an eval.py run before "
+                                 "paired.md); rerun it")
+            key = (r["method"], r["dataset"])
+            if key in merged and merged[key][1]["per_episode"] != r["per_episode"]:
+                raise SystemExit(f"{path}: row {key[0]!r} on {key[1]} differs from {merged[key][0]}'s episode "
+                                 "by episode (not the same episodes)")
+            merged.setdefault(key, (path, r))
+    return [r for _, r in merged.values()]
+
+
+def main(argv=None):
+    """``python -m lite_jax.report paired RUN/results.json ... [--reference LABEL]``: paired.md's
+    table over the rows of several runs of the same episodes."""
+    import argparse
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    pp = sub.add_parser("paired", help="every row against one, episode by episode, across runs")
+    pp.add_argument("results", nargs="+", help="eval.py results.json files (2D runs)")
+    pp.add_argument("--reference", default="Nearest Frontier", help="the row label to subtract "
+                    "(default: %(default)s)")
+    a = ap.parse_args(argv)
+    rows = merge_runs(a.results)
+    if not any(r["method"] == a.reference for r in rows):
+        raise SystemExit(f"--reference {a.reference!r}: no such row; rows: "
+                         f"{', '.join(sorted({r['method'] for r in rows}))}")
+    text = markdown_paired(paired(rows, a.reference))
+    print(text, end="")
+    return text
+
+
 def best(rows, dataset, metric):
     """The best (largest) mean of ``metric`` on ``dataset``, at the printed precision."""
     return max(round(r[metric], DIGITS[metric]) for r in rows if r["dataset"] == dataset)
@@ -444,3 +496,7 @@ def topology_picture(topo, cells, floor_z, tol, title, width=400):
                     (0, 0, 0), 1, cv2.LINE_AA)
     return titled(canvas, [title, f"final state {STATES[int(topo.state)]}; stairs: green visited, "
                                    "red unreachable, orange open"])
+
+
+if __name__ == "__main__":
+    main()

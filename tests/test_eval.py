@@ -280,6 +280,36 @@ def test_paired_differences_episode_by_episode():
     assert md.startswith("Against A, episode by episode") and "| B | +0.150(±0.050) | +0.0(±0.0) |" in md
 
 
+def test_paired_across_runs_of_the_same_episodes(tmp_path):
+    """python -m lite_jax.report paired: rows of two runs (a shared row equal episode by episode)
+    against a row of either; runs of other episodes are refused, naming the file and field."""
+    ones = np.ones(3)
+    nf = report.summarize("NF", "hm3d", [0.5, 0.6, 0.7], ones, ones, ones)
+    ds = {"hm3d": {"floors": 3, "source": "procedural test split", "world": {"L": 240}}}
+
+    def run(name, rows, **change):
+        path = tmp_path / name
+        path.write_text(json.dumps({"datasets": {"hm3d": {**ds["hm3d"], **change}}, "seeds": [0], "rows": rows}))
+        return str(path)
+    a = run("a.json", [nf, report.summarize("UF", "hm3d", [0.6, 0.6, 0.9], ones, ones, ones)])
+    b = run("b.json", [nf, report.summarize("greedy", "hm3d", [0.7, 0.8, 0.9], ones, ones, ones)])
+    text = report.main(["paired", a, b, "--reference", "UF"])
+    assert "| NF | -0.100(±0.058) |" in text and "| greedy | +0.100(±0.058) |" in text
+    assert len(report.merge_runs([a, b])) == 3                   # NF once
+    other = run("c.json", [report.summarize("NF", "hm3d", [0.5, 0.6, 0.8], ones, ones, ones)])
+    with pytest.raises(SystemExit, match="c.json: row 'NF' on hm3d differs from .*a.json's episode by episode"):
+        report.merge_runs([a, other])
+    val = run("v.json", [], source="procedural val split")
+    with pytest.raises(SystemExit, match="v.json: datasets.hm3d.source is 'procedural val split'; expected "
+                                         "'procedural test split'"):
+        report.merge_runs([a, val])
+    with pytest.raises(SystemExit, match="--reference 'RH': no such row; rows: NF, UF"):
+        report.main(["paired", a, "--reference", "RH"])
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SystemExit, match="bad.json: not an eval.py results.json"):
+        report.merge_runs([str(tmp_path / "bad.json")])
+
+
 def test_goal_std_scale_scales_the_pre_squash_noise():
     """S x the policy's std around its mean, before the sigmoid: 0 is the mean goal, 1 a training sample."""
     from lite_jax.policies import make_policy
