@@ -236,6 +236,15 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None, trace=None):
     return rows, curves, speed, videos, traces
 
 
+def write_paired(out, rows, reference, metrics=report.METRICS):
+    """paired.md of every row against baseline ``reference``'s (none without its row): (pairs, text)."""
+    pairs = report.paired(rows, BASELINES[reference][0], metrics)
+    text = report.markdown_paired(pairs, metrics) if pairs else None
+    if text:
+        report.write_text(os.path.join(out, "paired.md"), text)
+    return pairs, text
+
+
 def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     """Table III: every method inside the floor-stair topology on the held-out buildings."""
     for flag, given in (("--datasets", a.datasets), ("--table2", a.table2), ("--rows", a.rows),
@@ -323,10 +332,7 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     table = report.markdown3(rows)
     report.write_text(os.path.join(out, "table3.md"), table)
     report.write_text(os.path.join(out, "table3.csv"), report.csv3_text(rows))
-    pairs = report.paired(rows, BASELINES[a.paired_with][0], report.TABLE3_PAIRED)
-    paired_md = report.markdown_paired(pairs, report.TABLE3_PAIRED) if pairs else None
-    if paired_md:
-        report.write_text(os.path.join(out, "paired.md"), paired_md)
+    pairs, paired_md = write_paired(out, rows, a.paired_with, report.TABLE3_PAIRED)
     cells, floor_z = np.asarray(batch.cells), np.asarray(batch.floor_z)
     tol = mfw.fst.config.floor_tol_m
     for label, j, t, w in pictures:
@@ -513,10 +519,7 @@ def main(argv=None):
         if a.table2 or n_lite >= 2 else None
     if table2:
         report.write_text(os.path.join(out, "table2.md"), table2)
-    pairs = report.paired(rows, BASELINES[a.paired_with][0])
-    paired_md = report.markdown_paired(pairs) if pairs else None
-    if paired_md:
-        report.write_text(os.path.join(out, "paired.md"), paired_md)
+    pairs, paired_md = write_paired(out, rows, a.paired_with)
     trace_md = report.markdown_goal_trace(traces) if traces else None
     if trace_md:
         report.write_text(os.path.join(out, "goal_trace.md"), trace_md)

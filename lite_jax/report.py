@@ -33,12 +33,11 @@ COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 1
 
 def summarize(method, dataset, cr, ca, apl, success):
     """A row from per-episode metrics: mean and (population) std over all episodes."""
-    row = {"method": method, "dataset": dataset, "episodes": int(np.size(cr))}
+    row = {"method": method, "dataset": dataset, "episodes": int(np.size(cr)), "per_episode": {}}
     for name, v in zip(METRICS, (cr, ca, apl, success)):
-        v = np.asarray(v, np.float64)
+        v = np.asarray(v, np.float64).ravel()
         row[name], row[name + "_std"] = float(v.mean()), float(v.std())
-    row["per_episode"] = {name: np.asarray(v, np.float64).ravel().tolist()
-                          for name, v in zip(METRICS, (cr, ca, apl, success))}
+        row["per_episode"][name] = v.tolist()
     return row
 
 
@@ -79,8 +78,8 @@ def markdown_paired(rows, metrics=METRICS, digits=DIGITS):
 def merge_runs(paths):
     """The rows of several eval.py runs (results.json) of the same episodes, for ``paired`` across
     runs (e.g. a ``--greedy`` run against the baselines of another): the data sets they share
-    must have the same source (split or files), floors, world and seeds, and a row (method, data set) in two runs the same
-    episodes, else SystemExit names the file and field."""
+    must have the same source (split or files), floors, world and seeds, and a row (method, data
+    set) in two runs the same episodes, else SystemExit names the file and field."""
     merged, first = {}, {}
     for path in paths:
         try:
