@@ -30,6 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import dataclasses
 import datetime
+import math
 import re
 import sys
 import time
@@ -51,7 +52,8 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
-from lite_jax.explorers import BASELINES, EXPERTS, ORACLES, TABLE_METHODS, baseline, snap_label
+from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
+                                baseline, oracle_label, snap_label)
 from lite_jax.rollout import learned_goals, record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
@@ -425,6 +427,12 @@ def main(argv=None):
     ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
                     help="also compare every method's goals with EXPERT's on the method's own observations "
                          f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
+    ap.add_argument("--oracle-reveal-m", type=float, default=ORACLE_REVEAL_M, metavar="M",
+                    help="oracle_frontier counts the true floor's unexplored cells within M of a frontier "
+                    "cell (default %(default)s; as ppo.oracle_reveal_m)")
+    ap.add_argument("--oracle-path-offset-m", type=float, default=ORACLE_PATH_OFFSET_M, metavar="M",
+                    help="oracle_frontier's score is (cells + 1) / (path + M) (default %(default)s; smaller "
+                    "charges the path more; as ppo.oracle_path_offset_m)")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch of floors over this many devices (0: all)")
     mf = ap.add_argument_group("multi-floor (Table III)")
@@ -452,6 +460,10 @@ def main(argv=None):
         fail("--snap and --snap-bias are two snaps: give one")
     if a.global_fallback and not (a.snap or a.snap_bias is not None):
         fail("--global-fallback is the snap's fallback: give --snap or --snap-bias too")
+    if not (a.oracle_reveal_m >= 0 and a.oracle_path_offset_m > 0
+            and math.isfinite(a.oracle_reveal_m + a.oracle_path_offset_m)):
+        fail(f"--oracle-reveal-m {a.oracle_reveal_m} / --oracle-path-offset-m {a.oracle_path_offset_m}: "
+             "expected finite metres, >= 0 / > 0")
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES and m not in ORACLES]
     if bad:
@@ -482,7 +494,9 @@ def main(argv=None):
     for n in ds_names:
         if n not in PRESETS and not os.path.isdir(n):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
-    methods = [ORACLES[m] if m in ORACLES else baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
+    oracle_kw = dict(reveal_m=a.oracle_reveal_m, path_offset_m=a.oracle_path_offset_m)
+    methods = [(oracle_label(**oracle_kw), lambda world, m=m: ORACLES[m][1](world, **oracle_kw)) if m in ORACLES
+               else baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
         (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback)
          + (f" as {BASELINES[a.fallback_for][0]}'s fallback" if a.fallback_for else ""),
          lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias,

@@ -185,13 +185,29 @@ def nearest_frontier_global(world, **kw):
     return with_fallback(nearest_frontier_target(world, **kw), world.config.L, global_frontier_goal(world))
 
 
-def oracle_frontier_target(world, reveal_m=0.75, path_offset_m=1.0):
+def box_sums(x, h):
+    """Sum of ``x`` [L, L] over the (2h + 1)-square around each cell, clipped to the map: a
+    summed-area table, so its cost does not grow with h."""
+    s = jnp.pad(jnp.cumsum(jnp.cumsum(x, 0), 1), ((1, 0), (1, 0)))
+    L = x.shape[0]
+    lo, hi = jnp.clip(jnp.arange(L) - h, 0, L), jnp.clip(jnp.arange(L) + h + 1, 0, L)
+    return s[hi][:, hi] - s[lo][:, hi] - s[hi][:, lo] + s[lo][:, lo]
+
+
+ORACLE_REVEAL_M, ORACLE_PATH_OFFSET_M = 0.75, 1.0   # chosen on val floors (session 37)
+
+
+def oracle_frontier_target(world, reveal_m=ORACLE_REVEAL_M, path_offset_m=ORACLE_PATH_OFFSET_M):
     """Privileged (it reads the true floor; a teacher and an upper bound, never a robot's explorer):
     of ``nearest_frontier_paths``' candidates, the one with the most explorable cells of the true
     floor not yet explored within ``reveal_m`` (a square) per path length + ``path_offset_m``:
-    (n + 1) / (path + offset), so with nothing to find it is Nearest Frontier.
+    (n + 1) / (path + offset), so with nothing to find it is Nearest Frontier. A smaller offset
+    charges the path more (towards Nearest Frontier), a larger one less (towards the most to find).
     ``target(maps, state, params) -> (goal, found)``, ``state`` the observation's EnvState."""
     c = world.config
+    if not (reveal_m >= 0 and path_offset_m > 0 and math.isfinite(reveal_m + path_offset_m)):
+        raise ValueError(f"oracle_frontier: expected reveal_m >= 0 and path_offset_m > 0 (m), "
+                         f"got {reveal_m}, {path_offset_m}")
     L, h = c.L, round(reveal_m / c.cell_size)
     offset = path_offset_m / c.cell_size
     paths = nearest_frontier_paths(world)
@@ -199,7 +215,7 @@ def oracle_frontier_target(world, reveal_m=0.75, path_offset_m=1.0):
     def target(maps, state, params):
         true = frontier.crop(params.floors.cells[state.floor_id], world.local_top_left(state.pose), L, 0)
         unexplored = (((true & fl.EXPLORABLE) > 0) & (maps[1] == 0)).astype(jnp.int32)
-        n = jax.lax.reduce_window(unexplored, 0, jax.lax.add, (2 * h + 1, 2 * h + 1), (1, 1), "SAME")
+        n = box_sums(unexplored, h)
         p = paths(maps)
         score = jnp.where(jnp.isfinite(p), (n + 1) / (p + offset), -1.0).reshape(-1)
         k = jnp.argmax(score)
@@ -217,6 +233,14 @@ def oracle_frontier(world, **kw):
         return jnp.where(found[:, None], goal, elsewhere(key, obs))
     choose.privileged = True
     return choose
+
+
+def oracle_label(reveal_m=ORACLE_REVEAL_M, path_offset_m=ORACLE_PATH_OFFSET_M):
+    """The oracle's row label, with its constants where they are not the defaults."""
+    label = ORACLES["oracle_frontier"][0]
+    if (reveal_m, path_offset_m) != (ORACLE_REVEAL_M, ORACLE_PATH_OFFSET_M):
+        label += f" (reveal {reveal_m:g} m, path offset {path_offset_m:g} m)"
+    return label
 
 
 def utility_frontier_target(world, lam=None, sensor_range_m=None, sweeps=None):

@@ -7,11 +7,13 @@ metrics)``: a rollout of ``num_steps`` global steps of ``num_envs`` floors (``la
 sharded over several devices when ``make_update`` gets a mesh.
 """
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 
 from envs.pytree import pytree_dataclass
+from lite_jax import explorers
 from lite_jax.policies import goal_action, goal_distribution
 
 
@@ -37,6 +39,10 @@ class PPOConfig:
     imitate: str = ""
     imitate_coef: float = 1.0
     imitate_frames: int = 0
+    # imitate=oracle_frontier's constants (explorers.oracle_frontier_target): the true floor's
+    # unexplored cells counted within oracle_reveal_m of a frontier cell, per path + oracle_path_offset_m
+    oracle_reveal_m: float = explorers.ORACLE_REVEAL_M
+    oracle_path_offset_m: float = explorers.ORACLE_PATH_OFFSET_M
     # Frontier snap in training (not the paper's; off by default): each sampled goal moves to the
     # nearest frontier region (explorers.snap_goals) before the world takes it; evaluate with --snap.
     snap: bool = False
@@ -50,7 +56,7 @@ class PPOConfig:
     fallback_for: str = ""
 
     def __post_init__(self):
-        from lite_jax.explorers import EXPERTS, PRIVILEGED_EXPERTS
+        EXPERTS, PRIVILEGED_EXPERTS = explorers.EXPERTS, explorers.PRIVILEGED_EXPERTS
         if self.imitate and self.imitate not in EXPERTS and self.imitate not in PRIVILEGED_EXPERTS:
             raise ValueError(f"PPOConfig.imitate: unknown expert {self.imitate!r}; valid: '' (none), "
                              + ", ".join(list(EXPERTS) + list(PRIVILEGED_EXPERTS)))
@@ -63,6 +69,10 @@ class PPOConfig:
         if self.fallback_for and self.imitate:
             raise ValueError(f"PPOConfig.imitate: {self.imitate!r} with fallback_for={self.fallback_for!r}: "
                              "the expert's goals are not the policy's decisions; give one")
+        if not (self.oracle_reveal_m >= 0 and self.oracle_path_offset_m > 0
+                and math.isfinite(self.oracle_reveal_m + self.oracle_path_offset_m)):
+            raise ValueError(f"PPOConfig.oracle_reveal_m / oracle_path_offset_m: expected >= 0 / > 0 metres, "
+                             f"got {self.oracle_reveal_m} / {self.oracle_path_offset_m}")
         if self.snap and self.snap_bias >= 0:
             raise ValueError(f"PPOConfig.snap_bias: {self.snap_bias} with snap=True: two snaps, give one")
         if not self.snap_bias < float("inf"):
@@ -136,22 +146,21 @@ def make_update(world, optimiser, cfg, mesh=None):
 
     expert = None
     if cfg.imitate:   # expert(obs, env_state, env_params) -> (goal, found) [B]
-        from lite_jax.explorers import EXPERTS, PRIVILEGED_EXPERTS
-        if cfg.imitate in EXPERTS:
-            target = jax.vmap(EXPERTS[cfg.imitate](world))
+        if cfg.imitate in explorers.EXPERTS:
+            target = jax.vmap(explorers.EXPERTS[cfg.imitate](world))
             expert = lambda obs, state, params: target(obs.maps)
         else:
-            target = jax.vmap(PRIVILEGED_EXPERTS[cfg.imitate](world), (0, 0, None))
+            kw = dict(reveal_m=cfg.oracle_reveal_m, path_offset_m=cfg.oracle_path_offset_m) \
+                if cfg.imitate == "oracle_frontier" else {}
+            target = jax.vmap(explorers.PRIVILEGED_EXPERTS[cfg.imitate](world, **kw), (0, 0, None))
             expert = lambda obs, state, params: target(obs.maps, state, params)
 
     fallback_for = None
     if cfg.fallback_for:
-        from lite_jax.explorers import EXPERTS
-        fallback_for = jax.vmap(EXPERTS[cfg.fallback_for](world))
+        fallback_for = jax.vmap(explorers.EXPERTS[cfg.fallback_for](world))
 
     snap = None
     if cfg.snap or cfg.snap_bias >= 0:
-        from lite_jax import explorers
         snap = explorers.snap_goals(world, cfg.snap_bias if cfg.snap_bias >= 0 else None)
 
     def rollout(ts, env_params):

@@ -367,12 +367,14 @@ def test_goal_biased_snap_matches_numpy():
     assert (picked[0.0] != picked[5.0]).any(axis=1)[:-1].sum() >= 3      # the goal does move the choice
 
 
-def test_oracle_frontier_matches_numpy():
+@pytest.mark.parametrize("reveal_m,path_offset_m", [(0.75, 1.0), (0.3, 4.0)])
+def test_oracle_frontier_matches_numpy(reveal_m, path_offset_m):
     """The privileged oracle's goal is, of Nearest Frontier's candidates (the reference planner's
     paths), the one of most (n + 1) / (path + offset), n the true floor's explorable cells not yet
     explored within reveal_m of it (a square, clipped to the local map); ties within 1e-4 may go
     either way. On a true floor with nothing left to explore it is Nearest Frontier's cell; with no
-    frontier it finds none and the explorer takes the global rule's goal."""
+    frontier it finds none and the explorer takes the global rule's goal. (The defaults and other
+    constants.)"""
     import collections
     from lite_jax.explorers import global_frontier_goal, local_belief, oracle_frontier, oracle_frontier_target, robot_cells
     L, B, M = 48, 7, 240
@@ -389,9 +391,10 @@ def test_oracle_frontier_matches_numpy():
     fid = np.array([0, 0, 0, 1, 0, 0, 0], np.int32)
     State = collections.namedtuple("State", "floor_id pose")
     state = State(jnp.asarray(fid), jnp.asarray(pose))
-    goal, found = jax.vmap(oracle_frontier_target(world), (0, 0, None))(jnp.asarray(maps), state, params)
+    kw = dict(reveal_m=reveal_m, path_offset_m=path_offset_m)
+    goal, found = jax.vmap(oracle_frontier_target(world, **kw), (0, 0, None))(jnp.asarray(maps), state, params)
     goal, found = np.asarray(goal), np.asarray(found)
-    h, offset = round(0.75 / c.cell_size), 1.0 / c.cell_size
+    h, offset = round(reveal_m / c.cell_size), path_offset_m / c.cell_size
     farther = 0   # envs where the true floor moves the choice past Nearest Frontier's cell
     for b in range(B):
         belief = np.asarray(local_belief(jnp.asarray(maps[b])))
@@ -416,7 +419,7 @@ def test_oracle_frontier_matches_numpy():
     obs = collections.namedtuple("Obs", "maps orientation window global_window")(
         jnp.asarray(maps), jnp.zeros(B, jnp.int32), jnp.zeros((B, 2), jnp.int32), jnp.zeros((B, 2), jnp.int32))
     key = jax.random.PRNGKey(0)
-    choose = oracle_frontier(world)
+    choose = oracle_frontier(world, **kw)
     assert choose.privileged
     goals = np.asarray(choose(key, obs, state, params))
     np.testing.assert_array_equal(goals[:-1], goal[:-1])

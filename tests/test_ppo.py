@@ -266,6 +266,8 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(None, ["train.eval_floors=-1"])
     with pytest.raises(ValueError, match=r"TrainConfig.log_std_lr: must be >= 0 \(got -0.1\)"):
         load_config(None, ["train.log_std_lr=-0.1"])
+    with pytest.raises(ValueError, match=r"PPOConfig.oracle_reveal_m / oracle_path_offset_m: .* got -1.0 / 1.0"):
+        load_config(None, ["ppo.oracle_reveal_m=-1"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  policy: x\n")
     with pytest.raises(ValueError, match="unknown section 'trian'"):
