@@ -14,6 +14,7 @@ how far it walked per decision and what its decisions came to (``decision_kinds`
 none), over every episode and over those that ended short.
 """
 import argparse
+import dataclasses
 
 import cv2
 import jax
@@ -92,15 +93,20 @@ def main(argv=None):
     p.add_argument("--snap", action="store_true", help="the checkpoints' goals through the frontier snap (eval.py --snap)")
     p.add_argument("--snap-bias", type=float, metavar="A", help="the checkpoints' goals through the goal-biased "
                    "Nearest Frontier snap (eval.py --snap-bias)")
+    p.add_argument("--episode-frames", type=int, help="frames per episode (default: the world's, 1000)")
     a = p.parse_args(argv)
     if a.snap_bias is not None and not 0 <= a.snap_bias < float("inf"):
         raise SystemExit(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
-    explorers, cfg = [], WorldConfig(L=240, M=480)
+    if a.episode_frames is not None and a.episode_frames <= 0:
+        raise SystemExit(f"--episode-frames {a.episode_frames}: expected a positive number of frames")
+    explorers, cfg = [], WorldConfig(L=240, M=480)   # the paper's; a checkpoint's world otherwise
     for path in a.checkpoint:
         _, policy, world, _ = load_any(path)
         cfg = WorldConfig(**world)
         explorers.append((path + snap_label(a.snap, a.snap_bias),
                           lambda w, policy=policy: learned_goals(policy, w, snap=a.snap, snap_bias=a.snap_bias)))
+    if a.episode_frames:
+        cfg = dataclasses.replace(cfg, episode_frames=a.episode_frames)
     world = World(cfg)
     for m in filter(None, a.methods.split(",")):
         if m not in BASELINES:

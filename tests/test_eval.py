@@ -330,6 +330,27 @@ def test_goal_std_scale_scales_the_pre_squash_noise():
     assert ev.goal_label(1.0) == ""
 
 
+def test_leftovers_cli_reports_every_short_episode(capsys):
+    """python -m lite_jax.leftovers at the paper's L and M on two hm3d test floors, 100-frame
+    episodes (neither can reach success): both are reported short, with what they left, and each
+    set of decision kinds sums to 1; a bad frame count is named."""
+    from lite_jax import leftovers
+    leftovers.main(["--methods", "nearest_frontier", "--floors", "2", "--episode-frames", "100", "--split", "test"])
+    out = capsys.readouterr().out
+    assert "hm3d test floors 0-1, seed 1, L=240 M=480" in out
+    line = next(l for l in out.splitlines() if l.startswith("Nearest Frontier: "))
+    cr = float(re.search(r"CR ([0-9.]+)", line).group(1))
+    missing = float(re.search(r"missing ([0-9.]+) m\^2", line).group(1))
+    assert 0 < cr < 0.95 and "SR 0.000; 2 episodes short of success" in line and missing > 1.0
+    assert line.endswith("short on floors [0, 1]")
+    kinds = [l for l in out.splitlines() if l.startswith("  decisions, ")]
+    assert len(kinds) == 2
+    for l in kinds:
+        assert abs(sum(float(v) for v in re.findall(r" ([0-9.]+)(?:,|$)", l.split(": ", 1)[1])) - 1) < 0.02, l
+    with pytest.raises(SystemExit, match="--episode-frames 0: expected a positive number of frames"):
+        leftovers.main(["--episode-frames", "0"])
+
+
 def test_leftovers_finds_the_pockets_and_where_they_lie():
     """Two unexplored explorable pockets, one inside the agent's local window and one outside
     it, plus a one-cell sliver below the pocket size: their area, count, the share outside the
