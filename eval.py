@@ -30,7 +30,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import dataclasses
 import datetime
-import math
 import re
 import sys
 import time
@@ -53,7 +52,7 @@ from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
 from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
-                                baseline, oracle_label, snap_label)
+                                baseline, check_oracle_constants, oracle_label, snap_label)
 from lite_jax.rollout import learned_goals, record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
@@ -460,10 +459,10 @@ def main(argv=None):
         fail("--snap and --snap-bias are two snaps: give one")
     if a.global_fallback and not (a.snap or a.snap_bias is not None):
         fail("--global-fallback is the snap's fallback: give --snap or --snap-bias too")
-    if not (a.oracle_reveal_m >= 0 and a.oracle_path_offset_m > 0
-            and math.isfinite(a.oracle_reveal_m + a.oracle_path_offset_m)):
-        fail(f"--oracle-reveal-m {a.oracle_reveal_m} / --oracle-path-offset-m {a.oracle_path_offset_m}: "
-             "expected finite metres, >= 0 / > 0")
+    try:
+        check_oracle_constants(a.oracle_reveal_m, a.oracle_path_offset_m, "--oracle-reveal-m / --oracle-path-offset-m")
+    except ValueError as e:
+        fail(e)
     names = [m for m in a.methods.split(",") if m]
     bad = [m for m in names if m not in BASELINES and m not in ORACLES]
     if bad:

@@ -197,6 +197,12 @@ def box_sums(x, h):
 ORACLE_REVEAL_M, ORACLE_PATH_OFFSET_M = 0.75, 1.0   # chosen on val floors (session 37)
 
 
+def check_oracle_constants(reveal_m, path_offset_m, names):
+    """ValueError naming ``names`` unless reveal_m >= 0 and path_offset_m > 0 (finite metres)."""
+    if not (reveal_m >= 0 and path_offset_m > 0 and math.isfinite(reveal_m + path_offset_m)):
+        raise ValueError(f"{names}: expected finite metres, >= 0 / > 0, got {reveal_m} / {path_offset_m}")
+
+
 def oracle_frontier_target(world, reveal_m=ORACLE_REVEAL_M, path_offset_m=ORACLE_PATH_OFFSET_M):
     """Privileged (it reads the true floor; a teacher and an upper bound, never a robot's explorer):
     of ``nearest_frontier_paths``' candidates, the one with the most explorable cells of the true
@@ -205,9 +211,7 @@ def oracle_frontier_target(world, reveal_m=ORACLE_REVEAL_M, path_offset_m=ORACLE
     charges the path more (towards Nearest Frontier), a larger one less (towards the most to find).
     ``target(maps, state, params) -> (goal, found)``, ``state`` the observation's EnvState."""
     c = world.config
-    if not (reveal_m >= 0 and path_offset_m > 0 and math.isfinite(reveal_m + path_offset_m)):
-        raise ValueError(f"oracle_frontier: expected reveal_m >= 0 and path_offset_m > 0 (m), "
-                         f"got {reveal_m}, {path_offset_m}")
+    check_oracle_constants(reveal_m, path_offset_m, "oracle_frontier: reveal_m / path_offset_m")
     L, h = c.L, round(reveal_m / c.cell_size)
     offset = path_offset_m / c.cell_size
     paths = nearest_frontier_paths(world)

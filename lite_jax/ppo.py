@@ -7,7 +7,6 @@ metrics)``: a rollout of ``num_steps`` global steps of ``num_envs`` floors (``la
 sharded over several devices when ``make_update`` gets a mesh.
 """
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -69,10 +68,11 @@ class PPOConfig:
         if self.fallback_for and self.imitate:
             raise ValueError(f"PPOConfig.imitate: {self.imitate!r} with fallback_for={self.fallback_for!r}: "
                              "the expert's goals are not the policy's decisions; give one")
-        if not (self.oracle_reveal_m >= 0 and self.oracle_path_offset_m > 0
-                and math.isfinite(self.oracle_reveal_m + self.oracle_path_offset_m)):
-            raise ValueError(f"PPOConfig.oracle_reveal_m / oracle_path_offset_m: expected >= 0 / > 0 metres, "
-                             f"got {self.oracle_reveal_m} / {self.oracle_path_offset_m}")
+        oracle = (self.oracle_reveal_m, self.oracle_path_offset_m)
+        explorers.check_oracle_constants(*oracle, "PPOConfig.oracle_reveal_m / oracle_path_offset_m")
+        if oracle != (explorers.ORACLE_REVEAL_M, explorers.ORACLE_PATH_OFFSET_M) and self.imitate != "oracle_frontier":
+            raise ValueError(f"PPOConfig.oracle_reveal_m / oracle_path_offset_m: {oracle[0]} / {oracle[1]} are "
+                             f"imitate=oracle_frontier's constants; imitate is {self.imitate!r}")
         if self.snap and self.snap_bias >= 0:
             raise ValueError(f"PPOConfig.snap_bias: {self.snap_bias} with snap=True: two snaps, give one")
         if not self.snap_bias < float("inf"):

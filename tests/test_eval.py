@@ -258,7 +258,7 @@ def test_cli_errors_are_clear(tmp_path):
         ev.main(["--paired-with", "nope", "--methods", "random"])
     with pytest.raises(SystemExit, match="--goal-std-scale -0.5: expected a finite number >= 0"):
         ev.main(["--goal-std-scale", "-0.5", "--methods", "random"])
-    with pytest.raises(SystemExit, match="--oracle-path-offset-m 0.0: expected finite metres, >= 0 / > 0"):
+    with pytest.raises(SystemExit, match="--oracle-reveal-m / --oracle-path-offset-m: expected finite metres, >= 0 / > 0, got 0.75 / 0.0"):
         ev.main(["--oracle-path-offset-m", "0", "--methods", "oracle_frontier"])
 
 

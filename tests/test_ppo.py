@@ -267,7 +267,9 @@ def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ValueError, match=r"TrainConfig.log_std_lr: must be >= 0 \(got -0.1\)"):
         load_config(None, ["train.log_std_lr=-0.1"])
     with pytest.raises(ValueError, match=r"PPOConfig.oracle_reveal_m / oracle_path_offset_m: .* got -1.0 / 1.0"):
-        load_config(None, ["ppo.oracle_reveal_m=-1"])
+        load_config(None, ["ppo.oracle_reveal_m=-1", "ppo.imitate=oracle_frontier", "ppo.imitate_frames=1"])
+    with pytest.raises(ValueError, match=r"3.0 / 1.0 are imitate=oracle_frontier's constants; imitate is 'nearest_frontier'"):
+        load_config(None, ["ppo.oracle_reveal_m=3", "ppo.imitate=nearest_frontier", "ppo.imitate_frames=1"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  policy: x\n")
     with pytest.raises(ValueError, match="unknown section 'trian'"):
