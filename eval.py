@@ -52,8 +52,8 @@ from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
 from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
-                                baseline, check_oracle_constants, oracle_label, snap_label)
-from lite_jax.rollout import learned_goals, record_episodes
+                                baseline, check_oracle_constants, oracle_label)
+from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
                  "lite2d_no_attention": "LITE-2D w.o. Attention",
@@ -72,6 +72,7 @@ class Checkpoint:
     policy: object
     world: WorldConfig
     preset: str
+    rules: dict        # {"floor" | "building": rollout.GoalRule}: how its goals are read by default
 
 
 @dataclasses.dataclass
@@ -92,10 +93,10 @@ SHIPPED = Path(__file__).resolve().parent / "lite_jax" / "bundles"   # trained w
 def load_policy(path):
     """bundle.load_any, its errors as eval.py's (a message and exit)."""
     try:
-        name, policy, world, preset = load_any(path)
+        name, policy, world, preset, rules = load_any(path)
     except (BundleError, ValueError) as e:
         fail(e)
-    return name, policy, WorldConfig(**world), preset
+    return name, policy, WorldConfig(**world), preset, rules
 
 
 def load_checkpoints(paths):
@@ -103,11 +104,11 @@ def load_checkpoints(paths):
     configs must agree on everything that changes the metrics."""
     out = []
     for path in paths:
-        name, policy, cfg, preset = load_policy(path)
+        name, policy, cfg, preset, rules = load_policy(path)
         label = POLICY_LABELS.get(name, name)
         if name == "lite2d" and cfg.frontier_weight == 0:
             label = "LITE-2D w.o. Frontier"
-        out.append(Checkpoint(label, policy, cfg, preset))
+        out.append(Checkpoint(label, policy, cfg, preset, rules))
         diff = [f.name for f in dataclasses.fields(cfg) if f.name not in TRAINING_ONLY
                 and getattr(cfg, f.name) != getattr(out[0].world, f.name)]
         if diff:
@@ -366,9 +367,11 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     return results
 
 
-def goal_label(std_scale):
-    """How a learned policy's goals were drawn, for its row label ('' when as in training)."""
-    return "" if std_scale == 1 else " (mean goal)" if std_scale == 0 else f" (goal std x{std_scale:g})"
+def learned_methods(checkpoints, rule, setting):
+    """(label, make) of each checkpoint's policy, its goals read by ``rule`` (a rollout.GoalRule:
+    the flags') or, where None, by the checkpoint's own rule for ``setting`` ("floor", "building")."""
+    return [(c.label + r.label(), lambda world, c=c, r=r: learned_goals(c.policy, world, r))
+            for c in checkpoints for r in [rule or c.rules[setting]]]
 
 
 def slug(text):
@@ -407,22 +410,7 @@ def main(argv=None):
                     help="paired.md compares every row with this baseline's, episode by episode "
                     "(default: %(default)s; it must be among --methods for the table)")
     ap.add_argument("--rows", help="append episodes/s rows to this file (e.g. BENCHMARKS.md)")
-    ap.add_argument("--goal-std-scale", type=float, default=1.0, metavar="S",
-                    help="learned policies sample their goals with S x their std (1: as in training)")
-    ap.add_argument("--greedy", action="store_const", dest="goal_std_scale", const=0.0,
-                    help="learned policies give their mean goal (--goal-std-scale 0)")
-    ap.add_argument("--snap", action="store_true",
-                    help="learned policies' goals move to the nearest frontier region of the local map "
-                    "(a post-process, not the paper's LITE-2D)")
-    ap.add_argument("--snap-bias", type=float, metavar="A",
-                    help="learned policies' goals pick Nearest Frontier's cell of least path length from "
-                    "the agent + A x distance from the goal (cells; beyond the paper, RESULTS.md)")
-    ap.add_argument("--global-fallback", action="store_true",
-                    help="with --snap or --snap-bias: a goal with no frontier to snap to in the local map "
-                    "heads for the global map's nearest frontier (as nearest_frontier_global; beyond the paper)")
-    ap.add_argument("--fallback-for", choices=list(EXPERTS), metavar="EXPERT",
-                    help="learned policies choose only where EXPERT finds no goal, EXPERT elsewhere "
-                    f"({', '.join(EXPERTS)}; as trained with ppo.fallback_for; beyond the paper)")
+    add_goal_rule_flags(ap)
     ap.add_argument("--goal-trace", choices=list(EXPERTS), metavar="EXPERT",
                     help="also compare every method's goals with EXPERT's on the method's own observations "
                          f"({', '.join(EXPERTS)}): goal_trace.md and results.json's goal_trace")
@@ -451,14 +439,10 @@ def main(argv=None):
     mf.add_argument("--camera-pitch", type=float, default=CAMERA_PITCH_DEG,
                     help="depth camera down-tilt in degrees (default %(default)s)")
     a = ap.parse_args(argv)
-    if not 0 <= a.goal_std_scale < float("inf"):
-        fail(f"--goal-std-scale {a.goal_std_scale}: expected a finite number >= 0")
-    if a.snap_bias is not None and not 0 <= a.snap_bias < float("inf"):
-        fail(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
-    if a.snap and a.snap_bias is not None:
-        fail("--snap and --snap-bias are two snaps: give one")
-    if a.global_fallback and not (a.snap or a.snap_bias is not None):
-        fail("--global-fallback is the snap's fallback: give --snap or --snap-bias too")
+    try:
+        rule = goal_rule_from_flags(a)   # None: each checkpoint's own
+    except ValueError as e:
+        fail(e)
     try:
         check_oracle_constants(a.oracle_reveal_m, a.oracle_path_offset_m, "--oracle-reveal-m / --oracle-path-offset-m")
     except ValueError as e:
@@ -495,12 +479,8 @@ def main(argv=None):
             fail(f"unknown data set {n!r}; valid: {', '.join(PRESETS)} or a folder of map files")
     oracle_kw = dict(reveal_m=a.oracle_reveal_m, path_offset_m=a.oracle_path_offset_m)
     methods = [(oracle_label(**oracle_kw), lambda world, m=m: ORACLES[m][1](world, **oracle_kw)) if m in ORACLES
-               else baseline(m, a.snap_bias, a.global_fallback) for m in names] + [
-        (c.label + goal_label(a.goal_std_scale) + snap_label(a.snap, a.snap_bias, a.global_fallback)
-         + (f" as {BASELINES[a.fallback_for][0]}'s fallback" if a.fallback_for else ""),
-         lambda world, c=c: learned_goals(c.policy, world, a.goal_std_scale, a.snap, a.snap_bias,
-                                          a.global_fallback, a.fallback_for or ""))
-        for c in checkpoints]
+               else baseline(m, a.snap_bias, bool(a.global_fallback)) for m in names] + \
+        learned_methods(checkpoints, rule, "building" if a.multi_floor else "floor")
     if not methods:
         fail("no methods to evaluate: give --methods or --checkpoint")
     if (a.meshes or a.up != "auto") and not a.multi_floor:

@@ -66,7 +66,7 @@ def initial_policy(tc, wc, key):
         return make_policy(tc.policy, key, wc.L, **goal_std)
     from lite_jax.bundle import load_any
     try:
-        name, policy, world, _ = load_any(tc.init_from)
+        name, policy, world, _, _ = load_any(tc.init_from)
     except ValueError as e:   # (a BundleError is one)
         raise ValueError(f"train.init_from: {e}") from None
     if name != tc.policy:

@@ -30,6 +30,7 @@ from envs.world import ORIENTATION_BINS, trained_world
 from lite_jax import checkpoint
 from lite_jax.nn import param_count
 from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
+from lite_jax.rollout import GoalRule
 
 FORMAT = "lite-jax-bundle"
 FORMAT_VERSION = 1          # bump on any change a version-1 reader would misread
@@ -245,6 +246,9 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
                      "preset": meta.get("config", {}).get("train", {}).get("preset")},
         "versions": {"lite_jax": _version("lite-jax"), "jax": jax.__version__, "numpy": np.__version__},
     }
+    trained = trained_rule(meta.get("config", {})).to_json()
+    if trained:   # a policy trained through a snap or as an expert's fallback is read the same way
+        spec["inference"] = {**dict.fromkeys(SETTINGS, trained), "chosen_on": "as trained"}
     os.makedirs(out_dir, exist_ok=True)
     weights = os.path.join(out_dir, WEIGHTS)
     blob = safetensors_bytes(arrays, {"format": FORMAT, "policy": name})
@@ -299,6 +303,7 @@ def load_bundle(path):
         if key in spec:
             sha = spec[key].get("sha256") if isinstance(spec[key], dict) else None
             _verify(os.path.join(d, file), sha, f"{spec_path} {key}.sha256")
+    goal_rules(spec, spec_path)
     like = _architecture(name, L, init_kwargs, spec_path)
     weights = os.path.join(d, WEIGHTS)
     arrays, _ = read_safetensors(weights)
@@ -307,10 +312,38 @@ def load_bundle(path):
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), spec
 
 
+SETTINGS = ("floor", "building")   # a 2D floor (eval.py), a building's topology (--multi-floor, the runtime)
+
+
+def goal_rules(spec, where):
+    """{setting: rollout.GoalRule} of a bundle's optional "inference" section ({"floor": {...},
+    "building": {...}, "chosen_on": "how it was chosen"}; a setting left out: as in training)."""
+    inference = spec.get("inference", {})
+    if not isinstance(inference, dict):
+        raise BundleError(f"{where}: inference: expected an object with {', '.join(SETTINGS)} and chosen_on, "
+                          f"found {inference!r}")
+    bad = sorted(set(inference) - {*SETTINGS, "chosen_on"})
+    if bad:
+        raise BundleError(f"{where}: inference.{bad[0]}: unknown field; expected {', '.join(SETTINGS)} or chosen_on")
+    try:
+        return {s: GoalRule.from_json(inference.get(s, {}), f"{where}: inference.{s}") for s in SETTINGS}
+    except ValueError as e:
+        raise BundleError(str(e)) from None
+
+
+def trained_rule(config):
+    """The GoalRule a train.py run's policy was trained with (its ppo section's snap, fallback)."""
+    ppo = config.get("ppo", {})
+    bias = ppo.get("snap_bias", -1.0)
+    return GoalRule(snap=bool(ppo.get("snap", False)), snap_bias=None if bias < 0 else float(bias),
+                    fallback_for=ppo.get("fallback_for", ""))
+
+
 def load_any(path):
-    """(policy name, policy, world config fields, training preset) of a bundle directory (or its
-    bundle.json), a train.py run directory or its policy.npz. Raises BundleError (a bundle) or
-    ValueError (a checkpoint) naming the file."""
+    """(policy name, policy, world config fields, training preset, {setting: GoalRule}) of a
+    bundle directory (or its bundle.json), a train.py run directory or its policy.npz (whose rule
+    is the one it trained with, in both settings). Raises BundleError (a bundle) or ValueError (a
+    checkpoint) naming the file."""
     if not os.path.exists(path):
         raise BundleError(f"checkpoint {path} does not exist")
     if os.path.isdir(path) and not os.path.exists(os.path.join(path, BUNDLE_JSON)) \
@@ -319,7 +352,7 @@ def load_any(path):
     if os.path.isdir(path) or path.endswith(BUNDLE_JSON):
         policy, spec = load_bundle(path)
         preset = spec.get("training", {}).get("preset") or "hm3d"
-        return spec["policy"], policy, trained_world(spec["world"]), preset
+        return spec["policy"], policy, trained_world(spec["world"]), preset, goal_rules(spec, path)
     meta = checkpoint.load_meta(path)
     if not meta:
         raise ValueError(f"{path}.json: missing; train.py writes this metadata (policy, config) "
@@ -329,4 +362,5 @@ def load_any(path):
         raise ValueError(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
     world = meta["config"]["world"]
     policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), int(world["L"])))
-    return name, policy, trained_world(world), meta["config"]["train"]["preset"]
+    rule = trained_rule(meta["config"])
+    return name, policy, trained_world(world), meta["config"]["train"]["preset"], dict.fromkeys(SETTINGS, rule)

@@ -81,8 +81,8 @@ def decision_kinds(gain, frontier_gap, expert_range, left, ends, gain_m2=0.5, re
 
 def main(argv=None):
     from lite_jax.bundle import load_any
-    from lite_jax.explorers import BASELINES, baseline, nearest_frontier_target, snap_label
-    from lite_jax.rollout import learned_goals, record_episodes
+    from lite_jax.explorers import BASELINES, baseline, nearest_frontier_target
+    from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a bundle or train.py run directory (repeatable)")
@@ -90,28 +90,27 @@ def main(argv=None):
     p.add_argument("--split", default="val", choices=("train", "val", "test"))
     p.add_argument("--floors", type=int, default=32)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--snap", action="store_true", help="the checkpoints' goals through the frontier snap (eval.py --snap)")
-    p.add_argument("--snap-bias", type=float, metavar="A", help="the checkpoints' goals through the goal-biased "
-                   "Nearest Frontier snap (eval.py --snap-bias)")
     p.add_argument("--episode-frames", type=int, help="frames per episode (default: the world's, 1000)")
+    add_goal_rule_flags(p)
     a = p.parse_args(argv)
-    if a.snap_bias is not None and not 0 <= a.snap_bias < float("inf"):
-        raise SystemExit(f"--snap-bias {a.snap_bias}: expected a finite number >= 0")
+    try:
+        rule = goal_rule_from_flags(a)   # None: each checkpoint's own (eval.py's)
+    except ValueError as e:
+        raise SystemExit(e) from None
     if a.episode_frames is not None and a.episode_frames <= 0:
         raise SystemExit(f"--episode-frames {a.episode_frames}: expected a positive number of frames")
     explorers, cfg = [], WorldConfig(L=240, M=480)   # the paper's; a checkpoint's world otherwise
     for path in a.checkpoint:
-        _, policy, world, _ = load_any(path)
-        cfg = WorldConfig(**world)
-        explorers.append((path + snap_label(a.snap, a.snap_bias),
-                          lambda w, policy=policy: learned_goals(policy, w, snap=a.snap, snap_bias=a.snap_bias)))
+        _, policy, world, _, rules = load_any(path)
+        cfg, r = WorldConfig(**world), rule or rules["floor"]
+        explorers.append((path + r.label(), lambda w, policy=policy, r=r: learned_goals(policy, w, r)))
     if a.episode_frames:
         cfg = dataclasses.replace(cfg, episode_frames=a.episode_frames)
     world = World(cfg)
     for m in filter(None, a.methods.split(",")):
         if m not in BASELINES:
             raise SystemExit(f"--methods: unknown {m!r}; valid: {', '.join(BASELINES)}")
-        explorers.append(baseline(m, a.snap_bias))
+        explorers.append(baseline(m, a.snap_bias, bool(a.global_fallback)))
     params = EnvParams.from_floors(generate_split("hm3d", a.split, 0, a.floors, M=cfg.M))
     cells, ids = np.asarray(params.floors.cells), jnp.arange(a.floors)
     print(f"hm3d {a.split} floors 0-{a.floors - 1}, seed {a.seed}, L={cfg.L} M={cfg.M}")

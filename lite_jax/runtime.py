@@ -47,7 +47,8 @@ from envs.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from envs.pytree import replace
 from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
-from lite_jax.explorers import BASELINES, EXPERTS
+from lite_jax.explorers import BASELINES
+from lite_jax.rollout import AS_TRAINED, GoalRule, add_goal_rule_flags, goal_rule_from_flags, learned_goals
 from lite_jax.topology import STATES
 
 log = logging.getLogger("lite_jax.runtime")
@@ -87,26 +88,18 @@ class Explorer:
     frame, LABEL_STAIR where a stair is: the simulator's semantic sensor), "geometric"
     (``lite_jax.stairs.GeometricStairs`` on the depth point cloud), "yolo:PATH.onnx" (the paper's
     YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``.
-    ``snap`` / ``snap_bias``: a learned policy's goals through ``explorers.frontier_snap``
-    (``global_fallback``: a goal with no frontier to snap to heads for the global map's nearest);
-    ``fallback_for``: its goals only where that expert (``explorers.EXPERTS``) finds none.
+    ``rule``: how a learned policy's goals are read (``rollout.GoalRule``: the sampling std, a
+    frontier snap, an expert it is the fallback of; ``from_bundle``: the bundle's "building" rule).
     ``max_frames``: the episode's frame budget; ``floor_budget``: ExploringFloor frames on one floor
     before it counts as explored (default: the world's ``episode_frames``)."""
 
     def __init__(self, world_config=WorldConfig(), explorer="nearest_frontier", *, policy=None,
                  stairs="geometric", camera_height=CAMERA_HEIGHT, camera_pitch_deg=CAMERA_PITCH_DEG,
-                 origin=None, goal_std_scale=1.0, snap=False, snap_bias=None, global_fallback=False,
-                 fallback_for="", seed=0,
+                 origin=None, rule=AS_TRAINED, seed=0,
                  topology_config=None, max_frames=2 ** 30, floor_budget=None, jump_m=1.0, depth_scale=1.0):
-        if not 0 <= goal_std_scale < float("inf"):
-            raise ValueError(f"Explorer: goal_std_scale {goal_std_scale}: expected a finite number >= 0")
-        if snap_bias is not None and not 0 <= snap_bias < float("inf"):
-            raise ValueError(f"Explorer: snap_bias {snap_bias}: expected a finite number >= 0")
-        if global_fallback and not (snap or snap_bias is not None):
-            raise ValueError("Explorer: global_fallback is the snap's fallback: give snap or snap_bias too")
-        if fallback_for and fallback_for not in EXPERTS:
-            raise ValueError(f"Explorer: fallback_for {fallback_for!r}: expected '' (none) or one of "
-                             f"{', '.join(EXPERTS)}")
+        if not isinstance(rule, GoalRule):
+            raise ValueError(f"Explorer: rule {rule!r}: expected a lite_jax.rollout.GoalRule")
+        self.rule = rule
         if floor_budget is not None:      # ExploringFloor frames on one floor (default: the episode's)
             if not (isinstance(floor_budget, (int, np.integer)) and floor_budget > 0):
                 raise ValueError(f"Explorer: floor_budget {floor_budget!r}: expected a positive integer (frames)")
@@ -117,10 +110,7 @@ class Explorer:
                                    camera_pitch_deg=camera_pitch_deg, known_coverage=False)
         c = self.mfw.config
         if policy is not None:
-            from lite_jax.rollout import learned_goals
-            self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, goal_std_scale,
-                                                                      snap, snap_bias, global_fallback,
-                                                                      fallback_for)
+            self.explorer_name, choose = "policy", learned_goals(policy, self.mfw.world, rule)
         elif explorer in BASELINES:
             self.explorer_name, choose = explorer, BASELINES[explorer][1](self.mfw.world)
         else:
@@ -157,13 +147,15 @@ class Explorer:
     @classmethod
     def from_bundle(cls, path, explorer=None, **kw):
         """The bundle's policy (``python -m lite_jax.export``) with the world it was trained in (L, M,
-        cell size, planner); ``explorer`` a baseline name instead of the policy, same world."""
-        from lite_jax.bundle import load_bundle
+        cell size, planner) and, unless ``rule`` is given, its "building" GoalRule; ``explorer`` a
+        baseline name instead of the policy, same world."""
+        from lite_jax.bundle import goal_rules, load_bundle
         policy, spec = load_bundle(path)
         fields = {f.name for f in dataclasses.fields(WorldConfig)}
         world = WorldConfig(**{k: v for k, v in trained_world(spec.get("world", {})).items() if k in fields})
         if explorer is not None:
             return cls(world, explorer, **kw)
+        kw.setdefault("rule", goal_rules(spec, path)["building"])
         return cls(world, policy=policy, **kw)
 
     def _detector(self, stairs):
@@ -470,8 +462,10 @@ def write_video(path, pictures, fps=10):
 
 
 def _explorer_from_args(a, meta):
-    kw = dict(stairs=a.stairs, goal_std_scale=a.goal_std_scale, snap=a.snap, snap_bias=a.snap_bias,
-              global_fallback=a.global_fallback, fallback_for=a.fallback_for or "", seed=a.seed)
+    kw = dict(stairs=a.stairs, seed=a.seed)
+    rule = goal_rule_from_flags(a)   # None: the bundle's
+    if rule is not None:
+        kw["rule"] = rule
     for k in ("origin", "camera_height", "camera_pitch_deg", "depth_scale"):
         if k in meta:
             kw[k] = meta[k]
@@ -496,20 +490,7 @@ def main(argv=None):
     rp.add_argument("--explorer", help=f"a baseline instead of the bundle's policy: {', '.join(BASELINES)}")
     rp.add_argument("--stairs", default="geometric", help="ground_truth, geometric, none or yolo:PATH.onnx")
     rp.add_argument("--video", default="maps.mp4", help="video file name in OUT (.mp4 or .gif); '' for none")
-    rp.add_argument("--goal-std-scale", type=float, default=1.0, metavar="S",
-                    help="the policy samples its goal with S x its std (1: as in training)")
-    rp.add_argument("--greedy", action="store_const", dest="goal_std_scale", const=0.0,
-                    help="the policy's mean goal (--goal-std-scale 0)")
-    rp.add_argument("--snap", action="store_true",
-                    help="the policy's goal moves to the nearest frontier region (not the paper's LITE-2D)")
-    rp.add_argument("--snap-bias", type=float, metavar="A", help="the policy's goal picks Nearest Frontier's "
-                    "cell of least path + A x distance from the goal (not the paper's LITE-2D)")
-    rp.add_argument("--global-fallback", action="store_true",
-                    help="with --snap or --snap-bias: a goal with no frontier to snap to heads for the global "
-                    "map's nearest frontier (eval.py --global-fallback; not the paper's LITE-2D)")
-    rp.add_argument("--fallback-for", choices=list(EXPERTS), metavar="EXPERT",
-                    help=f"the policy chooses only where EXPERT ({', '.join(EXPERTS)}) finds no goal, EXPERT "
-                    "elsewhere (as trained with ppo.fallback_for; not the paper's LITE-2D)")
+    add_goal_rule_flags(rp)
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--L", type=int, default=240, help="local map size without a bundle")
     rp.add_argument("--M", type=int, default=480, help="global map size without a bundle")

@@ -326,8 +326,9 @@ def test_goal_std_scale_scales_the_pre_squash_noise():
     np.testing.assert_allclose(u[0.0], mean, atol=1e-4)
     np.testing.assert_allclose(u[0.5] - mean, 0.5 * (u[1.0] - mean), atol=1e-3)
     assert np.abs(u[1.0] - mean).max() > 0.1                             # the noise is there
-    assert ev.goal_label(0.0) == " (mean goal)" and ev.goal_label(0.5) == " (goal std x0.5)"
-    assert ev.goal_label(1.0) == ""
+    from lite_jax.rollout import GoalRule
+    assert GoalRule(0.0).label() == " (mean goal)" and GoalRule(0.5).label() == " (goal std x0.5)"
+    assert GoalRule().label() == ""
 
 
 def test_leftovers_cli_reports_every_short_episode(capsys):
@@ -396,3 +397,33 @@ def test_leftovers_finds_the_pockets_and_where_they_lie():
     # episode 1: no reachable frontier (fgap finite, erange NaN), gained
     np.testing.assert_allclose(decision_kinds(gain, fgap, erange, left, [5, 2]),
                                np.array([2, 1, 2, 1, 1]) / 7)
+
+
+def test_a_bundles_own_rule_reads_its_goals_unless_flags_replace_it(tmp_path):
+    """A bundle whose bundle.json carries an inference rule (the mean goal through the goal-biased
+    snap, for one floor) is evaluated with it by default: the same episodes as the flags that spell
+    it out; any rule flag replaces it whole; --multi-floor takes its "building" rule."""
+    import dataclasses
+    from lite_jax.bundle import BUNDLE_JSON, save_bundle
+    from lite_jax.policies import make_policy
+    from lite_jax.rollout import GoalRule
+    world = dataclasses.replace(TINY, episode_frames=50, n_rays=32)
+    meta = {"policy": "lite2d", "iteration": 1, "frames": 1,
+            "config": {"world": dataclasses.asdict(world), "ppo": {}, "train": {"preset": "small"}}}
+    bundle = tmp_path / "b"
+    save_bundle(make_policy("lite2d", jax.random.PRNGKey(0), world.L), "lite2d", meta, str(bundle))
+    spec = json.loads((bundle / BUNDLE_JSON).read_text())
+    spec["inference"] = {"floor": {"goal_std_scale": 0, "snap_bias": 0.3, "global_fallback": True},
+                         "building": {"goal_std_scale": 0}, "chosen_on": "a test"}
+    (bundle / BUNDLE_JSON).write_text(json.dumps(spec))
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    write_ros_map(maps, "a", 36, 44)
+    common = ["--datasets", str(maps), "--methods=", "--checkpoint", str(bundle), "--map-M", "96", "--video", "0"]
+    own = ev.main(common + ["--out", str(tmp_path / "own")])["rows"]
+    spelled = ev.main(common + ["--greedy", "--snap-bias", "0.3", "--global-fallback", "--out", str(tmp_path / "f")])["rows"]
+    assert [r["method"] for r in own] == ["LITE-2D (mean goal) + goal-biased NF snap (A=0.3) + global fallback"]
+    assert own[0]["per_episode"] == spelled[0]["per_episode"] and own[0]["method"] == spelled[0]["method"]
+    ck = ev.load_checkpoints([str(bundle)])
+    assert [m for m, _ in ev.learned_methods(ck, GoalRule(goal_std_scale=1.0), "floor")] == ["LITE-2D"]
+    assert [m for m, _ in ev.learned_methods(ck, None, "building")] == ["LITE-2D (mean goal)"]

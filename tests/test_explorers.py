@@ -223,11 +223,11 @@ def test_a_policy_as_nearest_frontiers_fallback_chooses_only_where_it_finds_no_t
     Frontier's target where it finds one (env 1), the policy's own goal where not (env 0)."""
     from lite_jax.explorers import nearest_frontier_target
     from lite_jax.policies import make_policy
-    from lite_jax.rollout import learned_goals, policy_goals
+    from lite_jax.rollout import GoalRule, learned_goals, policy_goals
     world, obs = one_with_a_frontier_one_without()
     key = jax.random.PRNGKey(0)
     policy = make_policy("lite2d", jax.random.PRNGKey(0), 40)
-    got = np.asarray(learned_goals(policy, world, fallback_for="nearest_frontier")(key, obs))
+    got = np.asarray(learned_goals(policy, world, GoalRule(fallback_for="nearest_frontier"))(key, obs))
     own = np.asarray(policy_goals(policy, world.config)(key, obs))
     target, found = jax.vmap(nearest_frontier_target(world))(obs.maps)
     assert found.tolist() == [False, True]

@@ -16,6 +16,7 @@ from lite_jax.bundle import (BUNDLE_JSON, WEIGHTS, BundleError, load_any, load_b
                              safetensors_bytes, save_bundle)
 from lite_jax.export import RULES, TOLERANCE, main, onnx_max_abs_diff, primitives, to_onnx
 from lite_jax.policies import POLICIES, make_policy
+from lite_jax.rollout import AS_TRAINED, GoalRule
 
 L = 32
 
@@ -79,8 +80,9 @@ def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
     os.makedirs(tmp_path / "run")
     checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, meta)
     for path in ("bundle", "bundle/bundle.json", "run", "run/policy.npz"):
-        name, back, world, _ = load_any(str(tmp_path / path))
+        name, back, world, _, rules = load_any(str(tmp_path / path))
         assert name == "lite2d_global" and back.global_goal and world["M"] == 2 * L
+        assert rules == {"floor": AS_TRAINED, "building": AS_TRAINED}   # trained without a snap
         assert world["G"] == 2 * L      # saved without G: observed its training M        _same(policy, back)
     with pytest.raises(BundleError, match="nothing.*does not exist"):
         load_any(str(tmp_path / "nothing"))
@@ -90,6 +92,45 @@ def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
     os.remove(tmp_path / "run" / "policy.npz.json")
     with pytest.raises(ValueError, match="policy.npz.json: missing; train.py writes"):
         load_any(str(tmp_path / "run"))
+
+
+def test_a_bundle_carries_the_rule_its_goals_are_read_with(lite2d_bundle, tmp_path):
+    """bundle.json's optional "inference": the exporter writes the rule a run trained with (here
+    as Nearest Frontier's fallback); a hand-chosen one per setting is read back; a setting left
+    out is as in training; a bad field is named with its file."""
+    policy = lite2d_bundle[1]
+    meta = _meta("lite2d")
+    meta["config"]["ppo"] = {"fallback_for": "nearest_frontier", "snap_bias": -1.0}
+    spec = save_bundle(policy, "lite2d", meta, str(tmp_path / "fb"))
+    assert spec["inference"] == {"floor": {"fallback_for": "nearest_frontier"},
+                                 "building": {"fallback_for": "nearest_frontier"}, "chosen_on": "as trained"}
+    assert load_any(str(tmp_path / "fb"))[4]["building"] == GoalRule(fallback_for="nearest_frontier")
+    os.makedirs(tmp_path / "run")                       # a run trained through the goal-biased snap
+    meta["config"].update(ppo={"snap_bias": 0.5}, train={"preset": "hm3d"})
+    checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, meta)
+    assert load_any(str(tmp_path / "run"))[4]["floor"] == GoalRule(snap_bias=0.5)
+    assert "inference" not in _read_json(os.path.join(lite2d_bundle[0], BUNDLE_JSON))   # trained plainly
+
+    d = str(tmp_path / "b")
+    save_bundle(policy, "lite2d", _meta("lite2d"), d)
+    spec_path = os.path.join(d, BUNDLE_JSON)
+    spec = _read_json(spec_path)
+    _write_json(spec_path, {**spec, "inference": {"floor": {"goal_std_scale": 0, "snap_bias": 0.3,
+                                                            "global_fallback": True}, "chosen_on": "val"}})
+    assert load_any(d)[4] == {"floor": GoalRule(0.0, snap_bias=0.3, global_fallback=True), "building": AS_TRAINED}
+    for inference, message in [
+            ({"flor": {}}, "bundle.json: inference.flor: unknown field; expected floor, building or chosen_on"),
+            ({"floor": {"greedy": True}}, "bundle.json: inference.floor.greedy: unknown field; expected some of "
+                                          "goal_std_scale, snap"),
+            ({"building": {"goal_std_scale": -1}}, "bundle.json: inference.building.goal_std_scale -1: expected "
+                                                   "a finite number >= 0"),
+            ({"floor": {"snap": "yes"}}, "bundle.json: inference.floor.snap 'yes': expected true or false"),
+            ({"floor": {"global_fallback": True}}, "bundle.json: inference.floor.global_fallback is the snap's "
+                                                   "fallback: give snap or snap_bias too"),
+            ({"floor": []}, "bundle.json: inference.floor: expected an object")]:
+        _write_json(spec_path, {**spec, "inference": inference})
+        with pytest.raises(BundleError, match=message.replace("(", r"\(")):
+            load_bundle(d)
 
 
 def test_hand_written_safetensors_equals_the_package(lite2d_bundle, tmp_path):

@@ -17,6 +17,7 @@ from envs.world import WorldConfig
 from lite_jax import runtime
 from lite_jax.bundle import load_bundle
 from lite_jax.explorers import BASELINES
+from lite_jax.rollout import GoalRule
 from lite_jax.runtime import Explorer
 from lite_jax.topology import STATES
 
@@ -133,12 +134,25 @@ def test_unknown_names_are_clear_errors():
         Explorer(WORLD, "nearest")
     with pytest.raises(ValueError, match="geometric"):
         Explorer(WORLD, stairs="magic")
-    with pytest.raises(ValueError, match="goal_std_scale -1: expected a finite number >= 0"):
-        Explorer(WORLD, goal_std_scale=-1)
-    with pytest.raises(ValueError, match="fallback_for 'nearest': expected '' \\(none\\) or one of nearest_frontier"):
-        Explorer(WORLD, fallback_for="nearest")
-    with pytest.raises(ValueError, match="global_fallback is the snap's fallback: give snap or snap_bias too"):
-        Explorer(WORLD, global_fallback=True)
+    with pytest.raises(ValueError, match="Explorer: rule 0.0: expected a lite_jax.rollout.GoalRule"):
+        Explorer(WORLD, rule=0.0)
+
+
+def test_from_bundle_reads_goals_by_the_bundles_building_rule(tmp_path):
+    """A bundle's inference.building rule (bundle.json) is the runtime's default; ``rule`` replaces it."""
+    import dataclasses
+    from lite_jax.bundle import BUNDLE_JSON, save_bundle
+    from lite_jax.policies import make_policy
+    from lite_jax.rollout import AS_TRAINED
+    world = WorldConfig(L=48, M=96)
+    meta = {"policy": "lite2d", "iteration": 1, "frames": 1,
+            "config": {"world": dataclasses.asdict(world), "ppo": {}, "train": {}}}
+    save_bundle(make_policy("lite2d", jax.random.PRNGKey(0), 48), "lite2d", meta, str(tmp_path))
+    spec = json.loads((tmp_path / BUNDLE_JSON).read_text())
+    spec["inference"] = {"floor": {"goal_std_scale": 0, "snap": True}, "building": {"goal_std_scale": 0}}
+    (tmp_path / BUNDLE_JSON).write_text(json.dumps(spec))
+    assert Explorer.from_bundle(str(tmp_path), stairs="none").rule == GoalRule(goal_std_scale=0.0)
+    assert Explorer.from_bundle(str(tmp_path), stairs="none", rule=AS_TRAINED).rule == AS_TRAINED
 
 
 # --- recordings and the CLI ---------------------------------------------------------------------
@@ -208,7 +222,7 @@ def test_from_bundle_with_the_geometric_stair_detector(recording):
     the policy's goals through the goal-biased snap with the global fallback (eval.py's flags)."""
     rec = recording
     ex = Explorer.from_bundle(os.path.join(ROOT, "lite_jax", "bundles", "lite2d"), stairs="geometric",
-                              goal_std_scale=0.0, snap_bias=0.3, global_fallback=True)
+                              rule=GoalRule(goal_std_scale=0.0, snap_bias=0.3, global_fallback=True))
     assert ex.mfw.config.M == 480 and ex.explorer_name == "policy"
     ds = [ex.step(rec["depth"][i], rec["intrinsics"], rec["pose"][i]) for i in range(30)]
     assert not any(d.events for d in ds)
