@@ -115,15 +115,19 @@ def with_fallback(target, L, fallback=None):
     return choose
 
 
-def global_frontier_goal(world):
+def global_frontier_goal(world, min_progress_m=0.5, sweeps=None):
     """``choose(key, obs)``: towards the frontier edge pixel of the pooled global map (its
     obstacle and explored channels) nearest the agent in a straight line, of those outside the
-    local map, clipped to the local map (the planner takes the agent to its border that way); a
-    uniform random goal where there is none. Nearest Frontier's fallback in
-    ``nearest_frontier_global`` (beyond the paper)."""
+    local map: the local cell reachable from the agent (``geodesic_from_agent``; unknown space
+    counts as free, as for the planner) nearest that pixel. A uniform random goal where there is no
+    such pixel, or where that cell is not ``min_progress_m`` nearer to it than the agent: the
+    planner would park the agent against the wall in between, and a deterministic explorer would
+    stand there for good. Nearest Frontier's fallback in ``nearest_frontier_global`` (beyond the paper)."""
     c = world.config
     L = c.L
     k = c.observed_global // L
+    sweeps = sweeps or world.P * 2
+    cells = jnp.arange(L, dtype=jnp.float32) + 0.5
 
     def one(key, maps, window, global_window):
         f = frontier.edges_of(maps[5] > 0, maps[4] > 0)
@@ -132,8 +136,13 @@ def global_frontier_goal(world):
         outside = (r < window[0]) | (r >= window[0] + L) | (col < window[1]) | (col >= window[1] + L)
         d = jnp.where(f & outside, (r - window[0] - L / 2) ** 2 + (col - window[1] - L / 2) ** 2, jnp.inf)
         j = jnp.argmin(d.reshape(-1))
-        goal = jnp.stack([col[0, j % L] - window[1], r[j // L, 0] - window[0]])
-        return jnp.where(jnp.isfinite(d.reshape(-1)[j]), jnp.clip(goal, 0.5, L - 0.5), _fallback(key, L))
+        tx, ty = col[0, j % L] - window[1], r[j // L, 0] - window[0]           # local (x, y)
+        reach = jnp.isfinite(geodesic_from_agent(local_belief(maps), world, sweeps))
+        e2 = jnp.where(reach, (cells[None, :] - tx) ** 2 + (cells[:, None] - ty) ** 2, jnp.inf)
+        n = jnp.argmin(e2.reshape(-1))
+        progress = jnp.hypot(tx - L / 2, ty - L / 2) - jnp.sqrt(e2.reshape(-1)[n])
+        ok = jnp.isfinite(d.reshape(-1)[j]) & (progress >= min_progress_m / c.cell_size)
+        return jnp.where(ok, _cell_to_goal(n, L), _fallback(key, L))
 
     def choose(key, obs):
         keys = jax.random.split(key, obs.orientation.shape[0])

@@ -142,48 +142,68 @@ def test_random_global_goals_cover_the_global_map_wherever_the_window_is():
     assert hist.min() > 0.7 * B / 16, hist                     # uniform over the whole map
 
 
-def global_frontier_goal_np(maps, window, global_window, L, k):
+def global_frontier_goal_np(maps, window, global_window, world, k, min_progress_m=0.5):
     """numpy reference: the pooled global map's frontier edge pixel nearest the agent outside the
-    local window, as a local (x, y) goal clipped to the window; None where there is none."""
+    local window; the goal is the reachable local cell (geodesic_np) nearest it, None (random)
+    where there is no such pixel or that cell is not min_progress_m nearer to it than the agent."""
+    L = world.config.L
     edge = ref.frontier_edges((maps[5] * EXPLORED) | (maps[4] * OBSTACLE))
-    best, goal = np.inf, None
+    best, target = np.inf, None
     for i, j in zip(*np.nonzero(edge)):
         r, c = global_window[0] + i * k + k / 2, global_window[1] + j * k + k / 2
         if window[0] <= r < window[0] + L and window[1] <= c < window[1] + L:
             continue
         d = (r - window[0] - L / 2) ** 2 + (c - window[1] - L / 2) ** 2
         if d < best:
-            best, goal = d, np.clip([c - window[1], r - window[0]], 0.5, L - 0.5)
-    return goal
+            best, target = d, (c - window[1], r - window[0])
+    if target is None:
+        return None
+    reach = np.isfinite(geodesic_np((maps[1] * EXPLORED) | (maps[0] * OBSTACLE), world, world.P * 2))
+    rows, cols = np.nonzero(reach)
+    e = np.hypot(cols + 0.5 - target[0], rows + 0.5 - target[1])
+    n = np.argmin(e)
+    if np.hypot(target[0] - L / 2, target[1] - L / 2) - e[n] < min_progress_m / world.config.cell_size:
+        return None
+    return np.array([cols[n] + 0.5, rows[n] + 0.5])
 
 
 def test_global_frontier_goal_matches_numpy():
-    """Nearest Frontier's global fallback on random pooled maps and windows: the numpy reference's
-    goal, or a random goal in the local map where no frontier lies outside it."""
+    """Nearest Frontier's global fallback on random pooled maps and windows, and local maps walled
+    in on some sides: the numpy reference's goal (the reachable cell nearest the global frontier),
+    or a random goal in the local map where no frontier lies outside it or the agent, walled in
+    towards it, cannot get nearer (the agent of the last map is boxed in)."""
     from envs.world import Observation
     from lite_jax.explorers import global_frontier_goal
     world = World(WorldConfig(L=40, M=160))          # the pooled global map: 4 cells per pixel
-    rng, B = np.random.default_rng(0), 12
+    rng, B = np.random.default_rng(0), 14
     maps = np.zeros((B, 8, 40, 40), np.uint8)
     for b in range(B):
         lo, hi = sorted(rng.integers(0, 40, 2))
         maps[b, 5, lo:hi + 1] = rng.random((hi + 1 - lo, 40)) < 0.9    # explored rows, holes
         maps[b, 4] = maps[b, 5] & (rng.random((40, 40)) < 0.2)
-    maps[-1, 5] = 1                                    # all known: no frontier
+        for side in np.nonzero(rng.random(4) < 0.5)[0]:                # local walls 6-10 cells away
+            w = 20 + (-1) ** side * rng.integers(6, 11)
+            if side < 2:
+                maps[b, 0, w] = 1
+            else:
+                maps[b, 0, :, w] = 1
+    maps[-2, 5] = 1                                    # all known: no frontier
+    maps[-1, 0, [12, 28], 12:29] = maps[-1, 0, 12:29, [12, 28]] = 1   # boxed in
+    maps[:, 1] = maps[:, 0]
     window = rng.integers(0, 120, (B, 2)).astype(np.int32)
     gwin = rng.integers(-20, 20, (B, 2)).astype(np.int32)
     obs = Observation(maps=jnp.asarray(maps), orientation=jnp.zeros(B, jnp.int32), window=jnp.asarray(window),
                       global_window=jnp.asarray(gwin))
     got = np.asarray(jax.jit(global_frontier_goal(world))(jax.random.PRNGKey(0), obs))
-    found = 0
+    found = []
     for b in range(B):
-        want = global_frontier_goal_np(maps[b], window[b], gwin[b], 40, 4)
+        want = global_frontier_goal_np(maps[b], window[b], gwin[b], world, 4)
         if want is None:
             assert np.all((got[b] >= 0) & (got[b] <= 40)), got[b]
         else:
-            found += 1
+            found.append(b)
             np.testing.assert_allclose(got[b], want, atol=1e-4, err_msg=str(b))
-    assert 6 <= found < B
+    assert 6 <= len(found) < B - 2 and B - 1 not in found, found
 
 
 def one_with_a_frontier_one_without():
@@ -213,7 +233,7 @@ def test_snap_with_global_fallback_keeps_the_snap_where_the_local_map_has_a_fron
         elsewhere = np.asarray(global_frontier_goal(world)(key, obs))
         np.testing.assert_array_equal(plain[0], raw[0])                   # no frontier: the goal stays
         np.testing.assert_allclose(got[0], elsewhere[0])                  # ... or heads for the global one
-        np.testing.assert_allclose(elsewhere[0], [0.5, 18.0])    # west (pixel column 11: cell 46), row 78
+        np.testing.assert_allclose(elsewhere[0], [0.5, 17.5])    # west (pixel column 11: cell 46), row 78: cells 17, 18 tie
         np.testing.assert_array_equal(got[1], plain[1])
         assert abs(plain[1][0] - 29.5) < 1.5                              # the frontier at column 29
 
