@@ -9,6 +9,9 @@ Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV an
 from train.py's checkpoints (whose world configuration is used). Data sets: the test splits of the
 procedural presets (small, hm3d at M=480, mp3d at M=720) and folders of real maps (envs.maps).
 Each (method, data set) is compiled once; each seed then runs every floor at once as one batch.
+A learned policy's goals are read by its bundle's rule (bundle.json "inference": "floor" here,
+"building" with --multi-floor), else as trained; --goal-std-scale, --greedy, --snap, --snap-bias,
+--global-fallback or --fallback-for replace that rule whole (--goal-std-scale 1: as trained).
 The run folder gets table.md, table.csv, results.json (rows with their episodes, curves,
 episodes/s), figure3.png, video-*.gif, paired.md (every row against Nearest Frontier, or
 --paired-with's method, episode by episode with standard errors) and, for the ablations, table2.md.
