@@ -139,7 +139,7 @@ class World:
         self.hfov = math.radians(c.hfov_deg)
         self.P = c.L // c.plan_stride
         # known obstacles grow by the agent's radius, rounded up to whole planner cells
-        self.plan_offsets = fl.disk_offsets(math.ceil(c.agent_radius / (c.cell_size * c.plan_stride)))
+        self.plan_offsets = fl.disk_offsets(c.agent_radius / c.cell_size)  # the agent's disk, fine cells
         ring, self.ring_angles = planner.ring_offsets(c.plan_dirs, self.forward_cells / c.plan_stride)
         self.ring = jnp.asarray(ring, jnp.float32)
         self.ring_angles = jnp.asarray(self.ring_angles, jnp.float32)
