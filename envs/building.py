@@ -43,7 +43,6 @@ redrawn (``tries`` per direction), then the upper floor, then the whole set of f
 """
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
