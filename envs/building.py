@@ -334,9 +334,10 @@ def plan_cspace(blocked, stride, offsets, shift=(0, 0)):
     return ~b.reshape(b.shape[0] // stride, stride, b.shape[1] // stride, stride).all(axis=(1, 3))
 
 
-def plan_offsets(agent_radius=AGENT_RADIUS, resolution=CELL_SIZE):
-    """The planner's disk: the agent's radius in map cells (as ``World.plan_offsets``)."""
-    return disk_offsets(agent_radius / resolution)
+def plan_offsets(agent_radius=AGENT_RADIUS, resolution=CELL_SIZE, margin=WorldConfig.plan_margin):
+    """The planner's disk: the agent's radius plus the planner's margin, in map cells (as
+    ``World.plan_offsets``)."""
+    return disk_offsets(agent_radius / resolution + margin)
 
 
 def _coarse_reach(cells, seed, points, stride, offsets):
