@@ -104,7 +104,7 @@ def profile(world, params, B):
     parts = {
         "raycast+map update": (jax.vmap(lambda b, cl, p: world.sense(b, cl, p, None)),
                                (st.belief, cells, st.pose)),
-        "plan inputs (dilate+pool)": (jax.vmap(world.plan_inputs), (st,)),
+        "plan inputs (pool+dilate)": (jax.vmap(world.plan_inputs), (st,)),
         f"eikonal x{c.plan_iters}": (jax.vmap(lambda s: planner.relax(
             s.field, *world.plan_inputs(s), c.plan_iters)), (st,)),
         "whole frame": (jax.vmap(lambda s, cl: world.frame_step(s, cl, jax.random.PRNGKey(0))),

@@ -43,6 +43,7 @@ redrawn (``tries`` per direction), then the upper floor, then the whole set of f
 """
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -324,20 +325,19 @@ def _component(cells, seed, radius_cells):
 def plan_cspace(blocked, stride, offsets, shift=(0, 0)):
     """bool [ceil(M / stride)] ** 2: the cells the local planner (``envs.world``) may use, on a
     grid of ``stride`` x ``stride`` map cells shifted by ``shift`` cells (the planning window's
-    alignment: its top-left cell mod stride): ``planner.coarse_blocked`` of ``blocked`` (map
-    cells beyond the edge blocked), inverted. The planner's field moves between 4-neighbours, so
-    its reachable sets are this mask's 4-connected components."""
+    alignment: its top-left cell mod stride): ``blocked`` max-pooled, dilated by ``offsets``
+    (the agent's disk in planner cells) and inverted. The planner's field moves between
+    4-neighbours, so its reachable sets are this mask's 4-connected components."""
     M0, M1 = blocked.shape
     pad = ((shift[0], -(M0 + shift[0]) % stride), (shift[1], -(M1 + shift[1]) % stride))
     b = np.pad(blocked, pad, constant_values=True)
-    b = _shift_any(np.pad(b, stride, constant_values=True), offsets)[stride:-stride, stride:-stride]
-    return ~b.reshape(b.shape[0] // stride, stride, b.shape[1] // stride, stride).all(axis=(1, 3))
+    pooled = b.reshape(b.shape[0] // stride, stride, b.shape[1] // stride, stride).any(axis=(1, 3))
+    return ~_shift_any(pooled, offsets)
 
 
-def plan_offsets(agent_radius=AGENT_RADIUS, resolution=CELL_SIZE, margin=WorldConfig.plan_margin):
-    """The planner's disk: the agent's radius plus the planner's margin, in map cells (as
-    ``World.plan_offsets``)."""
-    return disk_offsets(agent_radius / resolution + margin)
+def plan_offsets(agent_radius=AGENT_RADIUS, stride=PLAN_STRIDE, resolution=CELL_SIZE):
+    """The planner's disk: the agent's radius rounded up to whole planner cells (as ``World``)."""
+    return disk_offsets(math.ceil(agent_radius / (resolution * stride)))
 
 
 def _coarse_reach(cells, seed, points, stride, offsets):
@@ -401,7 +401,7 @@ def _place_stair(rng, cells, seeds, must, lo, axis, length, width, reserved, rad
     in. With ``room_above`` (frame codes of the next stair up, at its widest), the upper floor must
     still have a place for it as its lower floor (else a middle floor often has room for one
     stair only, and the building is redrawn)."""
-    offsets = plan_offsets(radius_cells * CELL_SIZE) if offsets is None else offsets
+    offsets = plan_offsets(radius_cells * CELL_SIZE, stride) if offsets is None else offsets
     core_res, box_res = reserved
     frame = _footprint(length, width)
     code = _ORIENT[axis](frame)
@@ -533,7 +533,7 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     if not 1 <= F <= BANK // 2:
         raise FloorError(f"generate_building: n_floors is {F}; expected 1 to {BANK // 2}")
     radius_cells = agent_radius / CELL_SIZE
-    offsets = plan_offsets(agent_radius)
+    offsets = plan_offsets(agent_radius, plan_stride)
     for _ in range(attempts):
         got = _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries,
                             plan_stride, offsets)

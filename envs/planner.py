@@ -106,13 +106,13 @@ def dilate(mask, offsets):
 
 
 def coarse_blocked(obstacle, stride, offsets):
-    """The planner's c-space on a fine window of known obstacles: fine cells within the agent's
-    disk ``offsets`` (fine cells) of an obstacle are blocked, and a planner cell (``stride`` x
-    ``stride`` fine cells) is blocked when all of its fine cells are. A straight corridor
-    whose navigable strip (floor.NAVIGABLE) is one fine cell wide stays open to the planner."""
+    """Known obstacles of a fine window, max-pooled by ``stride`` and dilated by the agent
+    (``offsets``: its disk in planner cells). Conservative: passages narrower than about 0.55 m
+    are closed (dilating on the fine map instead, exact or with a margin, was measured and lost
+    floors in buildings: RESULTS, "The planner's c-space")."""
     h, w = obstacle.shape
-    fine = dilate(obstacle, offsets)
-    return fine.reshape(h // stride, stride, w // stride, stride).all(axis=(1, 3))
+    pooled = obstacle.reshape(h // stride, stride, w // stride, stride).any(axis=(1, 3))
+    return dilate(pooled, offsets)
 
 
 def ring_offsets(n_dirs, radius):

@@ -181,8 +181,8 @@ def observe_maps(belief, pose, L, G, agent_cells):
 
 def coarse_blocked(obstacle, stride, offsets):
     h, w = obstacle.shape
-    fine = fl._shift_any(obstacle, offsets)
-    return fine.reshape(h // stride, stride, w // stride, stride).all(axis=(1, 3))
+    pooled = obstacle.reshape(h // stride, stride, w // stride, stride).any(axis=(1, 3))
+    return fl._shift_any(pooled, offsets)
 
 
 def lookup(field, r, c):

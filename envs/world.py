@@ -48,7 +48,6 @@ class WorldConfig:
     plan_iters: int = 8           # red-black sweeps (one colour each) of the Eikonal field per frame
     plan_goal_weight: float = 20.0  # soft-source weight (detour ratio beyond which a goal counts as unreachable)
     plan_dirs: int = 24           # directions on the planner's look-ahead ring
-    plan_margin: float = 0.0      # cells the planner keeps beyond the agent's radius (0: its exact c-space)
     d_min: float = 10.0           # D_min (cells); 10 makes r_f continuous
     d_max: float = 40.0           # D_max (cells)
     frontier_weight: float = 10.0  # lambda
@@ -66,7 +65,6 @@ class WorldConfig:
             (self.n_rays >= 2, "need at least 2 rays", "n_rays"),
             (self.cell_size > 0 and math.isfinite(self.cell_size), "must be a positive number", "cell_size"),
             (0 < self.success_coverage <= 1, "must be in (0, 1]", "success_coverage"),
-            (self.plan_margin >= 0, "must be >= 0", "plan_margin"),
         ]
         for ok, msg, key in checks:
             if not ok:
@@ -141,8 +139,7 @@ class World:
         self.hfov = math.radians(c.hfov_deg)
         self.P = c.L // c.plan_stride
         # known obstacles grow by the agent's radius, rounded up to whole planner cells
-        # the agent's disk (plus the margin), in map cells
-        self.plan_offsets = fl.disk_offsets(c.agent_radius / c.cell_size + c.plan_margin)
+        self.plan_offsets = fl.disk_offsets(math.ceil(c.agent_radius / (c.cell_size * c.plan_stride)))
         ring, self.ring_angles = planner.ring_offsets(c.plan_dirs, self.forward_cells / c.plan_stride)
         self.ring = jnp.asarray(ring, jnp.float32)
         self.ring_angles = jnp.asarray(self.ring_angles, jnp.float32)

@@ -122,34 +122,13 @@ def test_planner_relaxation_matches_numpy(seed):
 
 def test_coarse_blocked_matches_numpy():
     rng = np.random.default_rng(0)
-    for radius in (0.0, 1.8, 3.6):
+    for radius in (0.0, 1.8, 2.0, 3.6):
         obst = rng.random((48, 48)) < 0.03
         offs = fl.disk_offsets(radius)
         assert np.array_equal(np.asarray(planner.coarse_blocked(jnp.asarray(obst), 2, offs)),
                               ref.coarse_blocked(obst, 2, offs))
         assert np.array_equal(np.asarray(planner.dilate(jnp.asarray(obst), offs)),
                               fl._shift_any(obst, offs))
-
-
-@pytest.mark.parametrize("gap, open_", [(8, True), (7, False)])
-def test_the_planner_opens_a_corridor_exactly_when_the_agent_fits(gap, open_):
-    """Two walls ``gap`` cells apart: with 8 the agent's centre fits on one column (the free space
-    eroded by its 0.18 m disk is one cell wide), and the planner's cells (0.1 m, its c-space) join
-    the corridor's two ends on both alignments of its window; with 7 nothing fits and the planner
-    has the corridor closed."""
-    radius = 0.18 / 0.05
-    obst = np.zeros((40, 24), bool)
-    obst[:, 6] = obst[:, 6 + gap] = True
-    free = ~obst
-    free[:, :6] = free[:, 7 + gap:] = False
-    navigable, _ = fl.navigable_and_explorable(free, (20, 6 + gap // 2), radius)
-    assert navigable[:, 6 + gap // 2].all() == open_ and navigable.sum(1).max() == int(open_)
-    for shift in (0, 1):
-        b = np.array(planner.coarse_blocked(jnp.asarray(np.pad(obst, ((0, 0), (shift, 2 - shift)))),
-                                            2, fl.disk_offsets(radius)))
-        b[:, :3] = b[:, 4 + gap // 2:] = True                 # only the corridor between the walls
-        labels, _ = ndimage.label(~b)
-        assert (labels[0].max() > 0 and labels[0].max() == labels[-1].max()) == open_
 
 
 def test_lazy_cond_equals_cond_and_stays_a_branch_under_vmap():
