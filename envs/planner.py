@@ -15,8 +15,6 @@ distance to the goal, so before the wave arrives the agent heads straight for th
 in an obstacle or in unreachable space leads to the reachable cell nearest to it, and the
 planner can never hang: the field is finite and descending it always ends at a local minimum.
 """
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,43 +63,14 @@ def soft_source(shape, goal, goal_weight):
     return jnp.where(d < 0.5, 0.0, goal_weight * d)
 
 
-def _rects(offsets):
-    """A symmetric footprint (a disk of floor.disk_offsets) as a union of centred rectangles
-    (row half, col half), for a separable dilation."""
-    half = {}
-    for dr, dc in offsets:
-        half[int(dr)] = max(half.get(int(dr), 0), abs(int(dc)))
-    rects = [(max(abs(dr) for dr in half if half[dr] >= w), w) for w in sorted(set(half.values()))]
-    cover = {(dr, dc) for rh, ch in rects for dr in range(-rh, rh + 1) for dc in range(-ch, ch + 1)}
-    if cover != {(int(a), int(b)) for a, b in offsets}:
-        raise ValueError("dilate: the footprint is not a union of centred rectangles (a disk)")
-    return rects
-
-
-def _window_any(x, r, axis):
-    """OR of x over a window of +-r cells along ``axis`` (cells beyond the edge count as False)."""
-    if r == 0:
-        return x
-    n = x.shape[axis]
-    pad = [(0, 0)] * x.ndim
-    pad[axis % x.ndim] = (r, r)
-    xp = jnp.pad(x, pad)
-    parts = [jax.lax.slice_in_dim(xp, k, k + n, axis=axis) for k in range(2 * r + 1)]
-    return functools.reduce(jnp.logical_or, parts)
-
-
 def dilate(mask, offsets):
-    """Binary dilation of ``mask`` [..., H, W] by the disk ``offsets`` (floor.disk_offsets),
-    separably, rectangle by rectangle; nothing enters from beyond the array edge (as
-    floor._shift_any)."""
-    if len(offsets) == 0:
-        return jnp.zeros_like(mask)
-    out, by_width = None, {}
-    for rh, ch in _rects(offsets):
-        if ch not in by_width:
-            by_width[ch] = _window_any(mask, ch, -1)
-        d = _window_any(by_width[ch], rh, -2)
-        out = d if out is None else out | d
+    """Binary dilation of ``mask`` by the footprint ``offsets`` (from floor.disk_offsets)."""
+    h, w = mask.shape
+    k = int(np.abs(offsets).max()) if len(offsets) else 0
+    p = jnp.pad(mask, k)
+    out = jnp.zeros_like(mask)
+    for dr, dc in offsets:  # a static footprint of a few dozen offsets
+        out = out | p[k - dr:k - dr + h, k - dc:k - dc + w]
     return out
 
 

@@ -44,7 +44,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from envs import planner
 from envs.floor import (AGENT_RADIUS, CELL_SIZE, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, Floor,
                         disk_offsets)
 
@@ -110,10 +109,40 @@ def _cells(metres):
 
 # ---------------------------------------------------------------------------------- morphology
 
+def _disk_rects(radius_cells):
+    """The disk of ``disk_offsets`` as a union of centred rectangles (row half, col half)."""
+    off = disk_offsets(radius_cells)
+    half = {}
+    for dr, dc in off:
+        half[int(dr)] = max(half.get(int(dr), 0), abs(int(dc)))
+    rects = [(max(abs(dr) for dr in half if half[dr] >= w), w) for w in sorted(set(half.values()))]
+    cover = {(dr, dc) for rh, ch in rects for dr in range(-rh, rh + 1) for dc in range(-ch, ch + 1)}
+    assert cover == {(int(a), int(b)) for a, b in off}
+    return rects
+
+
+def _window_any(x, r, axis):
+    """OR of x over a window of +-r cells along ``axis`` (cells beyond the edge count as False)."""
+    if r == 0:
+        return x
+    n = x.shape[axis]
+    pad = [(0, 0)] * x.ndim
+    pad[axis % x.ndim] = (r, r)
+    xp = jnp.pad(x, pad)
+    parts = [lax.slice_in_dim(xp, k, k + n, axis=axis) for k in range(2 * r + 1)]
+    return functools.reduce(jnp.logical_or, parts)
+
+
 def dilate_disk(mask, radius_cells=RADIUS_CELLS):
     """Boolean dilation of ``mask`` [..., H, W] by the disk of ``disk_offsets(radius_cells)``;
     the same as floor._shift_any (nothing enters from beyond the array edge)."""
-    return planner.dilate(mask, disk_offsets(radius_cells))
+    out, by_width = None, {}
+    for rh, ch in _disk_rects(radius_cells):
+        if ch not in by_width:
+            by_width[ch] = _window_any(mask, ch, -1)
+        d = _window_any(by_width[ch], rh, -2)
+        out = d if out is None else out | d
+    return out
 
 
 def _paint(M, r0, r1, c0, c1, on):
