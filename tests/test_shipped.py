@@ -32,20 +32,40 @@ def test_shipped_bundle_loads_and_answers(name):
     assert log_std.shape == (2,) and np.isfinite(float(value)) and np.isfinite(np.asarray(head)).all()
 
 
+N_TEST_FLOORS = 8
+
+
+def short_episodes(spec, frames):
+    """The bundle's world with ``frames``-frame episodes, the first 8 procedural hm3d test floors."""
+    world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=frames))
+    params = EnvParams.from_floors(generate_split("hm3d", "test", 0, N_TEST_FLOORS, M=world.config.M))
+    return world, params
+
+
+@pytest.fixture(scope="module")
+def random_coverage():
+    """Random goals' CR after every decision [T, 8] of 600-frame episodes in the bundles' world
+    (every shipped bundle trained in the same one): one run serves both bundles' frame counts."""
+    _, spec = load_bundle(os.path.join(SHIPPED, "lite2d"))
+    world, params = short_episodes(spec, 600)
+    curve = jax.jit(lambda k: run_episodes(world, params, random_goals(world.config.L), k,
+                                           jnp.arange(N_TEST_FLOORS))[1])(jax.random.PRNGKey(0))
+    return np.asarray(curve), spec["world"]
+
+
 @pytest.mark.parametrize("name, frames", [("lite2d", 300), ("lite2d_imitation", 600)])
-def test_shipped_lite2d_beats_random_goals_on_test_floors(name, frames):
+def test_shipped_lite2d_beats_random_goals_on_test_floors(name, frames, random_coverage):
     """Short episodes of the bundle's world, in a fraction of the CPU time of full ones: lite2d's
     early lead is widest at 300 frames (8 test floors, seed 0: 0.694 vs 0.617; 16 floors, full
     1000-frame episodes 0.920 vs 0.838); lite2d_imitation, Nearest Frontier-like, starts slower
-    (300 frames: 0.651 vs 0.617; 600: 0.883 vs 0.769; 1000: 0.958 vs 0.878)."""
+    (300 frames: 0.651 vs 0.617; 600: 0.883 vs 0.769; 1000: 0.958 vs 0.878). Random goals' CR at
+    ``frames`` is read off one 600-frame run (decision frames / 25)."""
     policy, spec = load_bundle(os.path.join(SHIPPED, name))
-    world = World(dataclasses.replace(WorldConfig(**spec["world"]), episode_frames=frames))
-    n = 8
-    params = EnvParams.from_floors(generate_split("hm3d", "test", 0, n, M=world.config.M))
-    ids = jnp.arange(n)
-    ev = jax.jit(lambda choose, k: run_episodes(world, params, choose, k, ids)[0]["coverage_ratio"],
-                 static_argnums=0)
-    key = jax.random.PRNGKey(0)
-    cr_policy = np.asarray(ev(policy_goals(policy, world.config), key))
-    cr_random = np.asarray(ev(random_goals(world.config.L), key))
+    curve, random_world = random_coverage
+    assert WorldConfig(**spec["world"]) == WorldConfig(**random_world), name   # the same world
+    world, params = short_episodes(spec, frames)
+    ev = jax.jit(lambda k: run_episodes(world, params, policy_goals(policy, world.config), k,
+                                        jnp.arange(N_TEST_FLOORS))[0]["coverage_ratio"])
+    cr_policy = np.asarray(ev(jax.random.PRNGKey(0)))
+    cr_random = curve[frames // world.config.frames_per_goal - 1]
     assert cr_policy.mean() > cr_random.mean() + 0.05, (cr_policy, cr_random)
