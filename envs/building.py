@@ -519,8 +519,9 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
                       attempts=8) -> Building:
     """A procedural building (numpy arrays), deterministic in ``key_or_seed`` (int or PRNG key).
 
-    ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan on an M x M
-    grid (default the preset's M). Floor i+1 is reached from floor i by one stair, or by two with
+    ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan drawn on the
+    preset's own grid and padded with OUTSIDE to M x M (default the preset's M), so a key gives
+    the same building on every grid at least that large (a smaller M shrinks the plans). Floor i+1 is reached from floor i by one stair, or by two with
     probability ``p_two_stairs``; with probability ``p_start_above`` the agent starts on a floor
     above the ground floor, so a stair goes down from its start floor. A floor pair where no
     stair fits (``tries`` places per direction) swaps the upper floor for a fresh one; after
@@ -529,13 +530,14 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     """
     rng = _rng(key_or_seed)
     M = M or PRESETS[preset].default_M
+    G = min(M, PRESETS[preset].default_M)              # the grid the plans are drawn on
     F = int(n_floors or rng.integers(2, 5))
     if not 1 <= F <= BANK // 2:
         raise FloorError(f"generate_building: n_floors is {F}; expected 1 to {BANK // 2}")
     radius_cells = agent_radius / CELL_SIZE
     offsets = plan_offsets(agent_radius, plan_stride)
     for _ in range(attempts):
-        got = _try_building(rng, F, preset, M, floor_height, p_two_stairs, radius_cells, tries,
+        got = _try_building(rng, F, preset, G, floor_height, p_two_stairs, radius_cells, tries,
                             plan_stride, offsets)
         if got is not None:
             break
@@ -548,6 +550,7 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
         cells[f] &= np.uint8(BLOCKED | STAIR)
         cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8)
         cells[f] |= np.where(exp, EXPLORABLE, 0).astype(np.uint8)
+    cells = np.pad(cells, ((0, 0), (0, M - G), (0, M - G)), constant_values=OUTSIDE)
     start_floor = int(rng.integers(1, F)) if F > 1 and rng.random() < p_start_above else 0
     floor_z = (np.arange(F) * floor_height).astype(np.float32)
     return _with_stair_height(Building(

@@ -45,6 +45,21 @@ def test_generation_is_deterministic(buildings):
         np.testing.assert_array_equal(x, y)
 
 
+def test_a_larger_grid_pads_the_same_building(buildings):
+    # building i of a split is one building on every grid M >= the preset's: the larger grid
+    # only adds OUTSIDE (and no stair height) below and right of the preset's plans
+    big = generate_building(SEEDS[1], M=300)
+    b = buildings[1]
+    F, M = b.cells.shape[:2]
+    assert big.cells.shape == (F, 300, 300)
+    np.testing.assert_array_equal(big.cells[:, :M, :M], b.cells)
+    assert np.all(big.cells[:, M:] == OUTSIDE) and np.all(big.cells[:, :, M:] == OUTSIDE)
+    np.testing.assert_array_equal(big.stair_height[:, :M, :M], b.stair_height)
+    assert np.all(np.isnan(big.stair_height[:, M:].astype(np.float32)))
+    for k in ("starts", "start_floor", "floor_z", "stair_centre", "stair_axis", "stair_on"):
+        np.testing.assert_array_equal(getattr(big, k), getattr(b, k))
+
+
 def test_floors_are_valid_and_reach_their_stairs(buildings):
     for b in buildings:
         F = int(b.n_floors)
