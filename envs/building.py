@@ -520,8 +520,9 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     """A procedural building (numpy arrays), deterministic in ``key_or_seed`` (int or PRNG key).
 
     ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan drawn on the
-    preset's own grid and padded with OUTSIDE to M x M (default the preset's M), so a key gives
-    the same building on every grid at least that large (a smaller M shrinks the plans). Floor i+1 is reached from floor i by one stair, or by two with
+    preset's own grid and centred in an M x M one (default the preset's M) padded with OUTSIDE,
+    the origin moving accordingly (as ``envs.floor.make_floor``): a key gives one building, in
+    world coordinates, on every grid at least that large (a smaller M shrinks the plans). Floor i+1 is reached from floor i by one stair, or by two with
     probability ``p_two_stairs``; with probability ``p_start_above`` the agent starts on a floor
     above the ground floor, so a stair goes down from its start floor. A floor pair where no
     stair fits (``tries`` places per direction) swaps the upper floor for a fresh one; after
@@ -550,13 +551,14 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
         cells[f] &= np.uint8(BLOCKED | STAIR)
         cells[f] |= np.where(nav, NAVIGABLE, 0).astype(np.uint8)
         cells[f] |= np.where(exp, EXPLORABLE, 0).astype(np.uint8)
-    cells = np.pad(cells, ((0, 0), (0, M - G), (0, M - G)), constant_values=OUTSIDE)
+    a = (M - G) // 2
+    cells = np.pad(cells, ((0, 0), (a, M - G - a), (a, M - G - a)), constant_values=OUTSIDE)
     start_floor = int(rng.integers(1, F)) if F > 1 and rng.random() < p_start_above else 0
     floor_z = (np.arange(F) * floor_height).astype(np.float32)
     return _with_stair_height(Building(
-        cells=cells, floor_z=floor_z, starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32),
+        cells=cells, floor_z=floor_z, starts=np.stack([seeds[f] for f in range(F)]).astype(np.int32) + a,
         start_floor=np.int32(start_floor), n_floors=np.int32(F), resolution=np.float32(CELL_SIZE),
-        origin=np.zeros(2, np.float32), **_stair_fields(stairs, floor_z), stair_height=None))
+        origin=np.full(2, -a * CELL_SIZE, np.float32), **_stair_fields(stairs, floor_z), stair_height=None))
 
 
 def make_building(cells, floor_z, stairs=(), *, resolution=CELL_SIZE, origin=(0.0, 0.0),

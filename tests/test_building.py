@@ -45,18 +45,24 @@ def test_generation_is_deterministic(buildings):
         np.testing.assert_array_equal(x, y)
 
 
-def test_a_larger_grid_pads_the_same_building(buildings):
+def test_a_larger_grid_centres_the_same_building(buildings):
     # building i of a split is one building on every grid M >= the preset's: the larger grid
-    # only adds OUTSIDE (and no stair height) below and right of the preset's plans
+    # adds OUTSIDE (and no stair height) around the preset's plans and moves the origin, so
+    # stairs, starts and every cell keep their world coordinates
     big = generate_building(SEEDS[1], M=300)
     b = buildings[1]
     F, M = b.cells.shape[:2]
+    a = (300 - M) // 2
+    inner = (slice(None), slice(a, a + M), slice(a, a + M))
     assert big.cells.shape == (F, 300, 300)
-    np.testing.assert_array_equal(big.cells[:, :M, :M], b.cells)
-    assert np.all(big.cells[:, M:] == OUTSIDE) and np.all(big.cells[:, :, M:] == OUTSIDE)
-    np.testing.assert_array_equal(big.stair_height[:, :M, :M], b.stair_height)
-    assert np.all(np.isnan(big.stair_height[:, M:].astype(np.float32)))
-    for k in ("starts", "start_floor", "floor_z", "stair_centre", "stair_axis", "stair_on"):
+    np.testing.assert_array_equal(big.cells[inner], b.cells)
+    ring = np.ones((300, 300), bool)
+    ring[a:a + M, a:a + M] = False
+    assert np.all(big.cells[:, ring] == OUTSIDE) and np.all(np.isnan(big.stair_height[:, ring].astype(np.float32)))
+    np.testing.assert_array_equal(big.stair_height[inner], b.stair_height)
+    np.testing.assert_array_equal(big.starts, b.starts + a)
+    np.testing.assert_allclose(big.origin, np.asarray(b.origin) - a * 0.05, atol=1e-6)
+    for k in ("start_floor", "floor_z", "stair_centre", "stair_axis", "stair_on", "stair_z"):
         np.testing.assert_array_equal(getattr(big, k), getattr(b, k))
 
 
