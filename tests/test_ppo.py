@@ -1,7 +1,6 @@
 """PPO, checkpoints and configs."""
 import dataclasses
 import json
-import math
 import os
 
 import jax
@@ -304,30 +303,26 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     assert all(np.isfinite(m["imitation_nll"]) and 0 <= m["expert_found"] <= 1 for m in lines)
 
 
-def test_annealed_goal_std_is_followed_not_learned(tmp_path):
-    """train.goal_std_final: every rollout samples at the scheduled std (geometric, first to last
-    iteration) and the saved policy's log_std is the last one's, untouched by Adam."""
+def test_annealed_goal_std_schedule_and_its_errors():
+    """train.goal_std_final: geometric from the first iteration's std to the last's, and Adam
+    leaves log_std alone (a run that follows it: the fine-tuning test below)."""
     import train
     from lite_jax.config import TrainConfig
-    run = str(tmp_path / "ann")
-    train.main(["--run-dir", run] + TINY + ["train.iterations=2", "train.goal_std_final=0.5", "train.eval_floors=0"])
-    std = [json.loads(line)["goal_std"] for line in open(run + "/metrics.jsonl")]
-    np.testing.assert_allclose(std, [math.pi / math.sqrt(3), 0.5], rtol=1e-5)
     assert train.annealed_goal_std(TrainConfig(iterations=5, goal_std_final=0.5), 3, 2.0) == pytest.approx(1.0)
-    policy, _ = checkpoint.load(run + "/policy.npz", make_policy("lite2d", jax.random.PRNGKey(0), 48))
-    np.testing.assert_allclose(np.exp(policy.log_std), 0.5, rtol=1e-6)
-    tc = TrainConfig(lr=1e-4, goal_std_final=0.5)
-    assert train.log_std_lr_scale(tc)(policy).log_std == 0.0
+    policy = make_policy("lite2d", jax.random.PRNGKey(0), 48)
+    assert train.log_std_lr_scale(TrainConfig(lr=1e-4, goal_std_final=0.5))(policy).log_std == 0.0
     with pytest.raises(ValueError, match="TrainConfig.log_std_lr: an annealed goal std"):
         TrainConfig(goal_std_final=0.5, log_std_lr=1e-3)
     with pytest.raises(ValueError, match=r"TrainConfig.goal_std_final: must be >= 0"):
         TrainConfig(goal_std_final=-1.0)
 
 
-def test_a_run_fine_tunes_another_runs_weights(tmp_path):
+def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_path):
     """train.init_from: the run starts from the given run's policy (at lr 1e-9 it ends on those
     weights, leaf for leaf, far from another init); goal_std > 0 resets only the goal std; another
-    policy, L or G is refused naming the file."""
+    policy, L or G is refused naming the file. The same run anneals the goal std
+    (train.goal_std_final): every rollout samples at the scheduled std and the saved log_std is
+    the last one's, untouched by Adam (one run for both: each train.py run compiles its update)."""
     import train
     from envs.pytree import replace
     from envs.world import WorldConfig
@@ -336,12 +331,15 @@ def test_a_run_fine_tunes_another_runs_weights(tmp_path):
     cfg = to_dict(load_config(None, TINY))   # a run's policy.npz, as train.py writes it (other weights)
     a = make_policy("lite2d", jax.random.PRNGKey(7), 48)
     checkpoint.save(src + "/policy.npz", a, {"policy": "lite2d", "iteration": 1, "frames": 100, "config": cfg})
-    train.main(["--run-dir", ft] + TINY + ["train.iterations=1", "train.eval_floors=0", "train.lr=1e-9",
-                                           f"train.init_from={src}"])
+    train.main(["--run-dir", ft] + TINY + ["train.iterations=2", "train.eval_floors=0", "train.lr=1e-9",
+                                           f"train.init_from={src}", "train.goal_std_final=0.5"])
     like = make_policy("lite2d", jax.random.PRNGKey(0), 48)   # another init
     b, _ = checkpoint.load(ft + "/policy.npz", like)
-    for x, y, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(like)):
+    for x, y, z in zip(jax.tree.leaves(replace(a, log_std=b.log_std)), jax.tree.leaves(b), jax.tree.leaves(like)):
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6)
+    std = [json.loads(line)["goal_std"] for line in open(ft + "/metrics.jsonl")]
+    np.testing.assert_allclose(std, [float(np.exp(a.log_std).mean()), 0.5], rtol=1e-5)
+    np.testing.assert_allclose(np.exp(b.log_std), 0.5, rtol=1e-6)
     assert max(float(jnp.abs(x - z).max()) for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(like))) > 0.01
     wc = WorldConfig(L=48, M=240)
     p = train.initial_policy(TrainConfig(init_from=src, goal_std=0.25), wc, jax.random.PRNGKey(0))
