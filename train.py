@@ -209,8 +209,9 @@ def main(argv=None):
         update = jax.jit(make_update(world, opt, pc, mesh))
     except ValueError as e:
         sys.exit(f"train.py: {e}")
-    if mesh is not None:
-        ts = shard_train_state(ts, mesh)
+    # committed to its device(s) from the start, as update's outputs are: a state that mixed
+    # uncommitted leaves with committed ones (the annealed log_std below) compiled update twice
+    ts = shard_train_state(ts, mesh) if mesh is not None else jax.device_put(ts, jax.devices()[0])
     n_params = sum(x.size for x in jax.tree.leaves(policy))
     print(f"{tc.policy}: {n_params:,} parameters; {pc.num_envs} envs x {pc.num_steps} decisions x "
           f"{wc.frames_per_goal} frames per iteration on {1 if mesh is None else mesh.devices.size} "

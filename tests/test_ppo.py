@@ -317,12 +317,13 @@ def test_annealed_goal_std_schedule_and_its_errors():
         TrainConfig(goal_std_final=-1.0)
 
 
-def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_path):
+def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_path, caplog):
     """train.init_from: the run starts from the given run's policy (at lr 1e-9 it ends on those
     weights, leaf for leaf, far from another init); goal_std > 0 resets only the goal std; another
     policy, L or G is refused naming the file. The same run anneals the goal std
     (train.goal_std_final): every rollout samples at the scheduled std and the saved log_std is
-    the last one's, untouched by Adam (one run for both: each train.py run compiles its update)."""
+    the last one's, untouched by Adam (one run for both: each train.py run compiles its update),
+    and its update is compiled once, not again when the annealed log_std comes committed."""
     import train
     from envs.pytree import replace
     from envs.world import WorldConfig
@@ -331,8 +332,12 @@ def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_pat
     cfg = to_dict(load_config(None, TINY))   # a run's policy.npz, as train.py writes it (other weights)
     a = make_policy("lite2d", jax.random.PRNGKey(7), 48)
     checkpoint.save(src + "/policy.npz", a, {"policy": "lite2d", "iteration": 1, "frames": 100, "config": cfg})
-    train.main(["--run-dir", ft] + TINY + ["train.iterations=2", "train.eval_floors=0", "train.lr=1e-9",
-                                           f"train.init_from={src}", "train.goal_std_final=0.5"])
+    with jax.log_compiles(), caplog.at_level("WARNING"):
+        train.main(["--run-dir", ft] + TINY + ["train.iterations=2", "train.eval_floors=0", "train.lr=1e-9",
+                                               f"train.init_from={src}", "train.goal_std_final=0.5"])
+    compiles = [m for m in (r.getMessage() for r in caplog.records)   # compiled, or read from the cache
+                if m.startswith("Finished XLA compilation of jit(update)") or "cache hit for 'jit_update'" in m]
+    assert len(compiles) == 1, compiles
     like = make_policy("lite2d", jax.random.PRNGKey(0), 48)   # another init
     b, _ = checkpoint.load(ft + "/policy.npz", like)
     for x, y, z in zip(jax.tree.leaves(replace(a, log_std=b.log_std)), jax.tree.leaves(b), jax.tree.leaves(like)):
