@@ -522,12 +522,13 @@ def generate_building(key_or_seed, n_floors=None, preset="small", M=None, *,
     ``n_floors`` 2-4 (drawn when None); each floor is a procedural ``preset`` plan drawn on the
     preset's own grid and centred in an M x M one (default the preset's M) padded with OUTSIDE,
     the origin moving accordingly (as ``envs.floor.make_floor``): a key gives one building, in
-    world coordinates, on every grid at least that large (a smaller M shrinks the plans). Floor i+1 is reached from floor i by one stair, or by two with
-    probability ``p_two_stairs``; with probability ``p_start_above`` the agent starts on a floor
-    above the ground floor, so a stair goes down from its start floor. A floor pair where no
-    stair fits (``tries`` places per direction) swaps the upper floor for a fresh one; after
-    ``attempts`` fresh sets of floors, FloorError. Every stair end is reachable by the local
-    planner of cells ``plan_stride`` x 0.05 m for an agent of ``agent_radius`` (module docstring).
+    world coordinates, on every grid at least that large (a smaller M shrinks the plans). Floor
+    i+1 is reached from floor i by one stair, or by two with probability ``p_two_stairs``; with
+    probability ``p_start_above`` the agent starts on a floor above the ground floor, so a stair
+    goes down from its start floor. A floor pair where no stair fits (``tries`` places per
+    direction) swaps the upper floor for a fresh one; after ``attempts`` fresh sets of floors,
+    FloorError. Every stair end is reachable by the local planner of cells ``plan_stride`` x
+    0.05 m for an agent of ``agent_radius`` (module docstring).
     """
     rng = _rng(key_or_seed)
     M = M or PRESETS[preset].default_M
