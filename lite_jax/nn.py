@@ -46,8 +46,17 @@ def orthogonal(scale=1.0):
 
 def jit_init(fn):
     """Compile an ``init(key, ...)`` once per configuration (every argument but the key is static).
-    Run eagerly, each random op of an init compiles on its own: seconds on a CPU."""
+    Run eagerly, each random op of an init compiles on its own: seconds on a CPU. Only the layers
+    that draw arrays (Linear, Conv2d, Embedding, ``normal``) are compiled; the inits that compose
+    them run eagerly, so a policy of another size compiles only its new layer shapes (one jit
+    round them all compiled ~30 random draws per policy configuration: 3-5 s each on a CPU)."""
     return jax.jit(fn, static_argnames=[p for p in inspect.signature(fn).parameters if p != "key"])
+
+
+@jit_init
+def normal(key, shape, scale=1.0):
+    """scale x N(0, 1) of ``shape`` (float32)."""
+    return scale * jax.random.normal(key, shape, jnp.float32)
 
 
 @pytree_dataclass
@@ -115,7 +124,6 @@ class MultiHeadAttention:
     heads: int = static_field(default=4)
 
     @staticmethod
-    @jit_init
     def init(key, d, heads):
         assert d % heads == 0, "model width d must be a multiple of heads"
         k1, k2 = jax.random.split(key)
@@ -140,7 +148,6 @@ class TransformerBlock:
     fc2: Linear   # mlp_ratio * d -> d
 
     @staticmethod
-    @jit_init
     def init(key, d, heads, mlp_ratio=4):
         k1, k2, k3 = jax.random.split(key, 3)
         return TransformerBlock(LayerNorm.init(None, d), MultiHeadAttention.init(k1, d, heads),

@@ -26,8 +26,7 @@ import jax.numpy as jnp
 from envs import frontier
 from envs.pytree import pytree_dataclass, static_field
 from envs.world import ORIENTATION_BINS as N_ORIENTATIONS   # 5-degree heading bins
-from lite_jax.nn import (Conv2d, Embedding, LayerNorm, Linear, TransformerBlock, jit_init,
-                         max_pool2d, orthogonal)
+from lite_jax.nn import Conv2d, Embedding, LayerNorm, Linear, TransformerBlock, max_pool2d, normal, orthogonal
 
 N_CHANNELS = 8        # stacked map m_t: 4 local + 4 pooled global channels
 GOAL_STD_INIT = math.pi / math.sqrt(3.0)   # the logistic distribution's std: sigmoid(u) uniform
@@ -187,7 +186,6 @@ class Lite2D:
     frontier_input: bool = static_field(default=False)
 
     @staticmethod
-    @jit_init
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
              d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
              mixture=False, global_goal=False, frontier_input=False, goal_std=None):
@@ -204,7 +202,7 @@ class Lite2D:
         blocks = ()
         if attention:
             patch = Linear.init(next(keys), C, d)
-            pos = 0.02 * jax.random.normal(next(keys), (P * P, d), jnp.float32)
+            pos = normal(next(keys), (P * P, d), 0.02)
             blocks = tuple(TransformerBlock.init(next(keys), d, heads, mlp_ratio)
                            for _ in range(depth))
             norm = LayerNorm.init(None, d)
@@ -288,7 +286,6 @@ class AnsGlobal:
     POOL_BEFORE = (True, True, True, True, False)   # MaxPool2d(2) before each conv
 
     @staticmethod
-    @jit_init
     def init(key, L, hidden=256, goal_std=GOAL_STD_INIT):
         k = jax.random.split(key, 10)
         chans = (N_CHANNELS, 32, 64, 128, 64, 32)
