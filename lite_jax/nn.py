@@ -46,10 +46,10 @@ def orthogonal(scale=1.0):
 
 def jit_init(fn):
     """Compile an ``init(key, ...)`` once per configuration (every argument but the key is static).
-    Run eagerly, each random op of an init compiles on its own: seconds on a CPU. Only the layers
-    that draw arrays (Linear, Conv2d, Embedding, ``normal``) are compiled; the inits that compose
-    them run eagerly, so a policy of another size compiles only its new layer shapes (one jit
-    round them all compiled ~30 random draws per policy configuration: 3-5 s each on a CPU)."""
+    Run eagerly, each random op of an init compiles on its own: seconds on a CPU. Only the inits
+    that draw arrays (Linear, Conv2d, Embedding, ``normal``) are compiled; those that compose them
+    run eagerly, so a policy of another size compiles only its new layer shapes (one jit round a
+    whole policy compiled its ~30 draws anew per configuration: 3-5 s on a CPU)."""
     return jax.jit(fn, static_argnames=[p for p in inspect.signature(fn).parameters if p != "key"])
 
 

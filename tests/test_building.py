@@ -61,7 +61,7 @@ def test_a_larger_grid_centres_the_same_building(buildings):
     assert np.all(big.cells[:, ring] == OUTSIDE) and np.all(np.isnan(big.stair_height[:, ring].astype(np.float32)))
     np.testing.assert_array_equal(big.stair_height[inner], b.stair_height)
     np.testing.assert_array_equal(big.starts, b.starts + a)
-    np.testing.assert_allclose(big.origin, np.asarray(b.origin) - a * 0.05, atol=1e-6)
+    np.testing.assert_allclose(big.origin, np.asarray(b.origin) - a * float(b.resolution), atol=1e-6)
     for k in ("start_floor", "floor_z", "stair_centre", "stair_axis", "stair_on", "stair_z"):
         np.testing.assert_array_equal(getattr(big, k), getattr(b, k))
 
