@@ -17,6 +17,7 @@ import numpy as np
 from envs import floor as fl
 from envs.render import render_state
 from envs.sensor import EXPLORED
+from envs.world import trained_world
 from lite_jax.checkpoint import atomic_write
 from lite_jax.topology import STATES
 
@@ -75,54 +76,80 @@ def markdown_paired(rows, metrics=METRICS, digits=DIGITS):
     return "\n".join(lines) + "\n"
 
 
+# what makes two runs' episodes the same: per data set for Table I / II (results.json), per run for
+# Table III (table3.json)
+SAME_2D = ("source", "floors", "world")
+SAME_3 = ("preset", "split", "meshes", "sensing", "world", "topology", "frames_per_floor",
+          "camera_pitch_deg", "floors", "seeds")
+
+
 def merge_runs(paths):
-    """The rows of several eval.py runs (results.json) of the same episodes, for ``paired`` across
-    runs (e.g. a ``--greedy`` run against the baselines of another): the data sets they share
-    must have the same source (split or files), floors, world and seeds, and a row (method, data
-    set) in two runs the same episodes, else SystemExit names the file and field."""
-    merged, first = {}, {}
+    """The rows of several eval.py runs of the same episodes, for ``paired`` across runs (e.g. a
+    ``--greedy`` run against the baselines of another): results.json (Tables I and II; the data
+    sets they share must have the same source (split or files), floors, world and seeds) or
+    table3.json (Table III; the same buildings, world, topology, sensing and seeds), not a mix.
+    A row (method, data set) in two runs must be the same episodes, else SystemExit names the file
+    and field. Returns (rows, the metrics to pair: ``METRICS`` or ``TABLE3_PAIRED``)."""
+    merged, first, kinds = {}, {}, {}
     for path in paths:
         try:
             with open(path) as f:
                 run = json.load(f)
-            datasets, seeds, rows = run["datasets"], run["seeds"], run["rows"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"{path}: not an eval.py results.json ({type(e).__name__}: {e})")
+            rows, seeds = run["rows"], run["seeds"]
+            kind = "table3.json" if "buildings" in run else "results.json"
+            datasets = {None: {k: run[k] for k in SAME_3}} if kind == "table3.json" else \
+                {name: {**{k: ds.get(k) for k in SAME_2D}, "seeds": seeds} for name, ds in run["datasets"].items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            raise SystemExit(f"{path}: not an eval.py results.json or table3.json ({type(e).__name__}: {e})")
+        kinds.setdefault(kind, path)
+        if len(kinds) > 1:
+            raise SystemExit(f"{path}: a {kind}, {kinds['results.json' if kind == 'table3.json' else 'table3.json']} "
+                             "is the other kind: pair Table I / II runs or Table III runs, not both")
         for name, ds in datasets.items():
-            seen = first.setdefault(name, (path, ds, seeds))
-            for field, mine, theirs in [(k, ds.get(k), seen[1].get(k)) for k in ("source", "floors", "world")] + \
-                    [("seeds", seeds, seen[2])]:
+            if isinstance(ds.get("world"), dict):   # G = 0 is G = M
+                ds["world"] = trained_world(ds["world"])
+            seen = first.setdefault(name, (path, ds))
+            for field in ds:
+                mine, theirs = ds[field], seen[1][field]
+                where = f"datasets.{name}.{field}" if name and field != "seeds" else field
+                if isinstance(mine, dict) and isinstance(theirs, dict):   # name the key that differs
+                    where, mine, theirs = next((f"{where}.{k}", mine.get(k), theirs.get(k))
+                                               for k in {**theirs, **mine} if mine.get(k) != theirs.get(k)
+                                               ) if mine != theirs else (where, mine, theirs)
                 if mine != theirs:
-                    raise SystemExit(f"{path}: datasets.{name}.{field} is {mine!r}; expected {theirs!r} as in "
+                    raise SystemExit(f"{path}: {where} is {mine!r}; expected {theirs!r} as in "
                                      f"{seen[0]} (not the same episodes)")
         for r in rows:
             if "per_episode" not in r:
                 raise SystemExit(f"{path}: row {r.get('method')!r} has no per_episode (an eval.py run before "
                                  "paired.md); rerun it")
-            key = (r["method"], r["dataset"])
+            key = (r["method"], r.get("dataset"))
             if key in merged and merged[key][1]["per_episode"] != r["per_episode"]:
-                raise SystemExit(f"{path}: row {key[0]!r} on {key[1]} differs from {merged[key][0]}'s episode "
+                on = f" on {key[1]}" if key[1] else ""
+                raise SystemExit(f"{path}: row {key[0]!r}{on} differs from {merged[key][0]}'s episode "
                                  "by episode (not the same episodes)")
             merged.setdefault(key, (path, r))
-    return [r for _, r in merged.values()]
+    return [r for _, r in merged.values()], TABLE3_PAIRED if "table3.json" in kinds else METRICS
 
 
 def main(argv=None):
     """``python -m lite_jax.report paired RUN/results.json ... [--reference LABEL]``: paired.md's
-    table over the rows of several runs of the same episodes."""
+    table over the rows of several runs of the same episodes (or their table3.json: Table III's
+    CR, Steps and SR per building episode)."""
     import argparse
     ap = argparse.ArgumentParser(description=main.__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
     pp = sub.add_parser("paired", help="every row against one, episode by episode, across runs")
-    pp.add_argument("results", nargs="+", help="eval.py results.json files (2D runs)")
+    pp.add_argument("results", nargs="+", help="eval.py results.json files (2D runs) or table3.json files "
+                    "(--multi-floor runs)")
     pp.add_argument("--reference", default="Nearest Frontier", help="the row label to subtract "
                     "(default: %(default)s)")
     a = ap.parse_args(argv)
-    rows = merge_runs(a.results)
+    rows, metrics = merge_runs(a.results)
     if not any(r["method"] == a.reference for r in rows):
         raise SystemExit(f"--reference {a.reference!r}: no such row; rows: "
                          f"{', '.join(sorted({r['method'] for r in rows}))}")
-    text = markdown_paired(paired(rows, a.reference))
+    text = markdown_paired(paired(rows, a.reference, metrics), metrics)
     print(text, end="")
     return text
 

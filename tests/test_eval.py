@@ -297,7 +297,8 @@ def test_paired_across_runs_of_the_same_episodes(tmp_path):
     b = run("b.json", [nf, report.summarize("greedy", "hm3d", [0.7, 0.8, 0.9], ones, ones, ones)])
     text = report.main(["paired", a, b, "--reference", "UF"])
     assert "| NF | -0.100(±0.058) |" in text and "| greedy | +0.100(±0.058) |" in text
-    assert len(report.merge_runs([a, b])) == 3                   # NF once
+    rows, metrics = report.merge_runs([a, b])
+    assert len(rows) == 3 and metrics == report.METRICS          # NF once
     other = run("c.json", [report.summarize("NF", "hm3d", [0.5, 0.6, 0.8], ones, ones, ones)])
     with pytest.raises(SystemExit, match="c.json: row 'NF' on hm3d differs from .*a.json's episode by episode"):
         report.merge_runs([a, other])
@@ -305,11 +306,45 @@ def test_paired_across_runs_of_the_same_episodes(tmp_path):
     with pytest.raises(SystemExit, match="v.json: datasets.hm3d.source is 'procedural val split'; expected "
                                          "'procedural test split'"):
         report.merge_runs([a, val])
+    wide = run("w.json", [], world={"L": 240, "M": 480})
+    with pytest.raises(SystemExit, match="w.json: datasets.hm3d.world.M is 480; expected None"):
+        report.merge_runs([a, wide])
     with pytest.raises(SystemExit, match="--reference 'RH': no such row; rows: NF, UF"):
         report.main(["paired", a, "--reference", "RH"])
     (tmp_path / "bad.json").write_text("{}")
-    with pytest.raises(SystemExit, match="bad.json: not an eval.py results.json"):
+    with pytest.raises(SystemExit, match="bad.json: not an eval.py results.json or table3.json"):
         report.merge_runs([str(tmp_path / "bad.json")])
+
+
+def test_paired_across_table3_runs_of_the_same_buildings(tmp_path):
+    """python -m lite_jax.report paired over --multi-floor runs' table3.json: CR, Steps and SR per
+    building episode; G = 0 is G = M; other buildings (split, grid) or a Table I run are refused."""
+    same = {"preset": "small", "split": "test", "meshes": None, "sensing": "2d", "topology": {"T_thre": 0.8},
+            "frames_per_floor": 500, "camera_pitch_deg": 0.0, "floors": [2, 3], "seeds": [0]}
+
+    def row(method, cr, steps, sr):   # two two-floor buildings, each floor at its building's CR
+        return report.summarize_multifloor(method, np.repeat(np.array(cr)[:, None], 2, 1), np.array([2, 2]),
+                                           np.array(steps), np.array(sr), np.array([2, 2]))
+
+    def run(name, rows, G=480, **change):
+        path = tmp_path / name
+        path.write_text(json.dumps({**same, "world": {"L": 240, "M": 480, "G": G}, **change, "rows": rows,
+                                    "buildings": {}}))
+        return str(path)
+    a = run("a.json", [row("NF", [0.9, 0.8], [900, 1000], [True, False])])
+    b = run("b.json", [row("LITE", [0.95, 0.9], [800, 1000], [True, True])], G=0)
+    rows, metrics = report.merge_runs([a, b])
+    assert metrics == report.TABLE3_PAIRED
+    text = report.main(["paired", a, b, "--reference", "NF"])
+    assert "| Method | ΔCR | ΔSteps | ΔSR |" in text and "| LITE | +0.075(±0.025) | -50(±50) | +0.500(±0.500) |" in text
+    with pytest.raises(SystemExit, match="v.json: split is 'val'; expected 'test'"):
+        report.merge_runs([a, run("v.json", [], split="val")])
+    with pytest.raises(SystemExit, match="m.json: world.M is 240; expected 480"):
+        report.merge_runs([a, run("m.json", [], G=240, world={"L": 240, "M": 240, "G": 240})])
+    other = tmp_path / "t1.json"
+    other.write_text(json.dumps({"datasets": {}, "seeds": [0], "rows": []}))
+    with pytest.raises(SystemExit, match="t1.json: a results.json, .*a.json is the other kind"):
+        report.merge_runs([a, str(other)])
 
 
 def test_goal_std_scale_scales_the_pre_squash_noise():
