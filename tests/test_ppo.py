@@ -221,23 +221,26 @@ def test_gae_matches_numpy_and_a_success_that_continues_bootstraps():
     np.testing.assert_allclose(np.asarray(uncut - cut_all)[:-1], 0.99 * v[1:], rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("success", [False, True])
-def test_success_continues_changes_the_update_only_after_successes(success):
+def test_success_continues_changes_the_update_only_after_successes():
     """ppo.success_continues bootstraps through episode ends that are successes, so the update
-    differs exactly when the task reports them."""
+    differs exactly when the task reports them (here the env params say whether it does: one
+    program per setting for both)."""
     class Bandit(GoalBandit):
         def step(self, key, state, action, params):
             out = super().step(key, state, action, params)
-            return out[:4] + (dict(out[4], success=jnp.bool_(success)),)
+            return out[:4] + (dict(out[4], success=params),)
     env, opt = Bandit(), adamw(1e-3, max_grad_norm=1.0)
     policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=16)
-    leaves = []
+    leaves = {}
     for cont in (False, True):
         cfg = PPOConfig(num_envs=8, num_steps=2, epochs=1, minibatches=1, success_continues=cont)
         ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
-        leaves.append(jax.tree.leaves(jax.jit(make_update(env, opt, cfg))(ts, None)[0].policy))
-    same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(*leaves))
-    assert same != success
+        update = jax.jit(make_update(env, opt, cfg))
+        for success in (False, True):
+            leaves[cont, success] = jax.tree.leaves(update(ts, jnp.bool_(success))[0].policy)
+    same = lambda success: all(np.array_equal(np.asarray(a), np.asarray(b))
+                               for a, b in zip(leaves[False, success], leaves[True, success]))
+    assert same(False) and not same(True)
 
 
 def test_checkpoint_round_trips_exactly(tmp_path):
