@@ -103,8 +103,9 @@ def merge_runs(paths):
             raise SystemExit(f"{path}: not an eval.py results.json or table3.json ({type(e).__name__}: {e})")
         kinds.setdefault(kind, path)
         if len(kinds) > 1:
-            raise SystemExit(f"{path}: a {kind}, {kinds['results.json' if kind == 'table3.json' else 'table3.json']} "
-                             "is the other kind: pair Table I / II runs or Table III runs, not both")
+            other = next(p for k, p in kinds.items() if k != kind)
+            raise SystemExit(f"{path}: a {kind}, {other} is the other kind: pair Table I / II runs or "
+                             "Table III runs, not both")
         for name, ds in datasets.items():
             if isinstance(ds.get("world"), dict):   # G = 0 is G = M
                 ds["world"] = trained_world(ds["world"])
@@ -112,10 +113,9 @@ def merge_runs(paths):
             for field in ds:
                 mine, theirs = ds[field], seen[1][field]
                 where = f"datasets.{name}.{field}" if name and field != "seeds" else field
-                if isinstance(mine, dict) and isinstance(theirs, dict):   # name the key that differs
-                    where, mine, theirs = next((f"{where}.{k}", mine.get(k), theirs.get(k))
-                                               for k in {**theirs, **mine} if mine.get(k) != theirs.get(k)
-                                               ) if mine != theirs else (where, mine, theirs)
+                if mine != theirs and isinstance(mine, dict) and isinstance(theirs, dict):   # name the key
+                    k = next(k for k in {**theirs, **mine} if mine.get(k) != theirs.get(k))
+                    where, mine, theirs = f"{where}.{k}", mine.get(k), theirs.get(k)
                 if mine != theirs:
                     raise SystemExit(f"{path}: {where} is {mine!r}; expected {theirs!r} as in "
                                      f"{seen[0]} (not the same episodes)")

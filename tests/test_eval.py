@@ -319,7 +319,7 @@ def test_paired_across_runs_of_the_same_episodes(tmp_path):
 def test_paired_across_table3_runs_of_the_same_buildings(tmp_path):
     """python -m lite_jax.report paired over --multi-floor runs' table3.json: CR, Steps and SR per
     building episode; G = 0 is G = M; other buildings (split, grid) or a Table I run are refused."""
-    same = {"preset": "small", "split": "test", "meshes": None, "sensing": "2d", "topology": {"T_thre": 0.8},
+    same = {"preset": "small", "split": "test", "meshes": None, "sensing": "2d", "topology": {"t_thre": 250},
             "frames_per_floor": 500, "camera_pitch_deg": 0.0, "floors": [2, 3], "seeds": [0]}
 
     def row(method, cr, steps, sr):   # two two-floor buildings, each floor at its building's CR
