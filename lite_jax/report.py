@@ -90,7 +90,7 @@ def merge_runs(paths):
     table3.json (Table III; the same buildings, world, topology, sensing and seeds), not a mix.
     A row (method, data set) in two runs must be the same episodes, else SystemExit names the file
     and field. Returns (rows, the metrics to pair: ``METRICS`` or ``TABLE3_PAIRED``)."""
-    merged, first, kinds = {}, {}, {}
+    merged, first, first_kind = {}, {}, None
     for path in paths:
         try:
             with open(path) as f:
@@ -101,10 +101,9 @@ def merge_runs(paths):
                 {name: {**{k: ds.get(k) for k in SAME_2D}, "seeds": seeds} for name, ds in run["datasets"].items()}
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
             raise SystemExit(f"{path}: not an eval.py results.json or table3.json ({type(e).__name__}: {e})")
-        kinds.setdefault(kind, path)
-        if len(kinds) > 1:
-            other = next(p for k, p in kinds.items() if k != kind)
-            raise SystemExit(f"{path}: a {kind}, {other} is the other kind: pair Table I / II runs or "
+        first_kind = first_kind or (kind, path)
+        if kind != first_kind[0]:
+            raise SystemExit(f"{path}: a {kind}, {first_kind[1]} is the other kind: pair Table I / II runs or "
                              "Table III runs, not both")
         for name, ds in datasets.items():
             if isinstance(ds.get("world"), dict):   # G = 0 is G = M
@@ -129,7 +128,7 @@ def merge_runs(paths):
                 raise SystemExit(f"{path}: row {key[0]!r}{on} differs from {merged[key][0]}'s episode "
                                  "by episode (not the same episodes)")
             merged.setdefault(key, (path, r))
-    return [r for _, r in merged.values()], TABLE3_PAIRED if "table3.json" in kinds else METRICS
+    return [r for _, r in merged.values()], TABLE3_PAIRED if first_kind and first_kind[0] == "table3.json" else METRICS
 
 
 def main(argv=None):
