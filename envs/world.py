@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from envs import floor as fl
 from envs import frontier, planner, sensor
+from envs.checks import check
 from envs.floor import Floor
 from envs.pytree import pytree_dataclass
 from envs.sensor import EXPLORED, OBSTACLE, VISITED
@@ -55,20 +56,33 @@ class WorldConfig:
     success_bonus: float = 0.0    # added to r on the decision that succeeds; not the paper's (0)
 
     def __post_init__(self):
-        checks = [
-            (self.L > 0 and self.M % self.L == 0, "M must be a multiple of L", "M"),
-            (self.G >= 0 and self.G % self.L == 0, "G must be 0 or a multiple of L", "G"),
-            (self.L % self.plan_stride == 0, "L must be a multiple of plan_stride", "plan_stride"),
-            (self.episode_frames % self.frames_per_goal == 0,
-             "episode_frames must be a multiple of frames_per_goal", "episode_frames"),
-            (0 < self.d_min <= self.d_max, "need 0 < d_min <= d_max", "d_min"),
-            (self.n_rays >= 2, "need at least 2 rays", "n_rays"),
-            (self.cell_size > 0 and math.isfinite(self.cell_size), "must be a positive number", "cell_size"),
-            (0 < self.success_coverage <= 1, "must be in (0, 1]", "success_coverage"),
-        ]
-        for ok, msg, key in checks:
-            if not ok:
-                raise ValueError(f"WorldConfig.{key}: {msg} (got {getattr(self, key)!r})")
+        pos = "must be a number > 0"
+        check(self, [   # in order: a rule may rely on those before it (M % L after L >= 1)
+            ("L", lambda c: c.L >= 1, "must be a positive integer (cells)"),
+            ("M", lambda c: c.M >= c.L and c.M % c.L == 0, lambda c: f"must be a positive multiple of L={c.L}"),
+            ("G", lambda c: c.G >= 0 and c.G % c.L == 0, lambda c: f"must be 0 or a multiple of L={c.L}"),
+            ("cell_size", lambda c: c.cell_size > 0, pos),
+            ("frames_per_goal", lambda c: c.frames_per_goal >= 1, "must be a positive integer"),
+            ("episode_frames", lambda c: c.episode_frames >= c.frames_per_goal
+             and c.episode_frames % c.frames_per_goal == 0,
+             lambda c: f"must be a positive multiple of frames_per_goal={c.frames_per_goal}"),
+            ("success_coverage", lambda c: 0 < c.success_coverage <= 1, "must be in (0, 1]"),
+            ("forward_m", lambda c: c.forward_m > 0, pos),
+            ("turn_deg", lambda c: 0 < c.turn_deg <= 180, "must be in (0, 180]"),
+            ("agent_radius", lambda c: c.agent_radius > 0, pos),
+            ("hfov_deg", lambda c: 0 < c.hfov_deg < 180, "must be in (0, 180)"),
+            ("range_m", lambda c: c.range_m > 0, pos),
+            ("n_rays", lambda c: c.n_rays >= 2, "must be an integer >= 2 (rays per frame)"),
+            ("depth_noise_m", lambda c: c.depth_noise_m >= 0, "must be a number >= 0"),
+            ("plan_stride", lambda c: c.plan_stride >= 1 and c.L % c.plan_stride == 0,
+             lambda c: f"must be a positive divisor of L={c.L}"),
+            ("plan_iters", lambda c: c.plan_iters >= 1, "must be a positive integer"),
+            ("plan_goal_weight", lambda c: c.plan_goal_weight > 0, pos),
+            ("plan_dirs", lambda c: c.plan_dirs >= 1, "must be a positive integer"),
+            ("d_min", lambda c: 0 < c.d_min <= c.d_max, lambda c: f"must satisfy 0 < d_min <= d_max={c.d_max}"),
+            ("frontier_weight", lambda c: c.frontier_weight >= 0, "must be a number >= 0 (lambda)"),
+            ("area_scale", lambda c: c.area_scale >= 0, "must be a number >= 0"),
+        ])
 
     @property
     def decisions_per_episode(self):
@@ -91,12 +105,16 @@ def trained_world(fields):
 class EnvParams:
     floors: Floor               # a bank: every leaf has a leading axis N
     explorable_cells: jnp.ndarray  # int32 [N]
+    reset_floors: jnp.ndarray   # int32 []: a reset draws from the bank's first reset_floors floors; the
+                                # rest hold floors of episodes still running from an earlier bank
 
     @staticmethod
-    def from_floors(floors):
+    def from_floors(floors, reset_floors=None):
         cells = jnp.asarray(floors.cells)
         n = jnp.sum((cells & fl.EXPLORABLE) > 0, axis=(-2, -1)).astype(jnp.int32)
-        return EnvParams(floors=jax.tree.map(jnp.asarray, floors), explorable_cells=n)
+        drawn = cells.shape[0] if reset_floors is None else reset_floors
+        return EnvParams(floors=jax.tree.map(jnp.asarray, floors), explorable_cells=n,
+                         reset_floors=jnp.int32(drawn))
 
     @property
     def num_floors(self):
@@ -199,7 +217,7 @@ class World:
     # --- reset ------------------------------------------------------------------------------
     def reset(self, key, params):
         k_floor, k_yaw, k_sense = jax.random.split(key, 3)
-        fid = jax.random.randint(k_floor, (), 0, params.num_floors)
+        fid = jax.random.randint(k_floor, (), 0, params.reset_floors)
         return self.reset_to(k_yaw, k_sense, fid, params)
 
     def reset_to(self, k_yaw, k_sense, fid, params):
@@ -296,8 +314,24 @@ class World:
         return dataclasses.replace(state, field=jnp.where(blocked, planner.BIG, source))
 
     def step(self, key, state, action, params):
+        k_step, k_reset = jax.random.split(key)
+        obs, state, reward, done, info = self.transition(k_step, state, action, params)
+        obs, state = self.auto_reset(k_reset, obs, state, done, params)
+        return obs, state, reward, done, info
+
+    def auto_reset(self, key, obs, state, done, params):
+        """Where ``done``, a new episode on a floor drawn from the bank instead of (obs, state)."""
+        obs_reset, state_reset = self.reset(key, params)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, state)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_reset, obs)
+        return obs, state
+
+    def transition(self, key, state, action, params):
+        """``step`` without the reset: the observation and state after the decision even where the
+        episode ended (a learner bootstraps a time limit's return from that last observation).
+        ``info["truncated"]``: the episode ended at its frame budget without success (a time
+        limit, not a terminal state)."""
         c = self.config
-        k_frames, k_reset = jax.random.split(key)
         state = self.aim(state, action)
         d_fg = frontier.goal_frontier_distance(state.belief, state.goal, c.d_max)
         r_f = frontier.frontier_reward(d_fg, c.d_min, c.d_max)
@@ -305,7 +339,7 @@ class World:
 
         def body(s, k):
             return self.frame_step(s, cells, k), None
-        state, _ = jax.lax.scan(body, state, jax.random.split(k_frames, c.frames_per_goal))
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, c.frames_per_goal))
 
         explored, covered = self.coverage(state, params)
         r_g = (explored - state.explored).astype(jnp.float32) * c.cell_size ** 2 * c.area_scale
@@ -314,18 +348,15 @@ class World:
         area = covered * c.cell_size ** 2
         success = cr > c.success_coverage
         reward = r_g + c.frontier_weight * r_f + c.success_bonus * success
-        done = (state.frame >= c.episode_frames) | success
+        truncated = (state.frame >= c.episode_frames) & ~success
+        done = truncated | success
         info = {
             "coverage_ratio": cr, "coverage_area": area, "path_length": state.path_length,
             "apl": jnp.where(state.path_length > 0, area / jnp.maximum(state.path_length, 1e-6), 0.0),
             "success": success, "frames": state.frame, "r_g": r_g, "r_f": r_f, "d_fg": d_fg,
-            "floor_id": state.floor_id,
+            "floor_id": state.floor_id, "truncated": truncated,
         }
-        obs = self.observe(state)
-        obs_reset, state_reset = self.reset(k_reset, params)
-        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, state)
-        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs_reset, obs)
-        return obs, state, reward, done, info
+        return self.observe(state), state, reward, done, info
 
 
 def _or_pool(b, k):

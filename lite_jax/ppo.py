@@ -55,6 +55,21 @@ class PPOConfig:
     fallback_for: str = ""
 
     def __post_init__(self):
+        from envs.checks import check  # each field's type, then the ranges, in order
+        check(self, [
+            ("num_envs", lambda c: c.num_envs >= 1, "must be a positive integer"),
+            ("num_steps", lambda c: c.num_steps >= 1, "must be a positive integer"),
+            ("epochs", lambda c: c.epochs >= 1, "must be a positive integer"),
+            ("minibatches", lambda c: c.minibatches >= 1 and c.num_steps % c.minibatches == 0,
+             lambda c: f"must be a positive divisor of num_steps={c.num_steps}"),
+            ("gamma", lambda c: 0 < c.gamma <= 1, "must be in (0, 1]"),
+            ("gae_lambda", lambda c: 0 <= c.gae_lambda <= 1, "must be in [0, 1]"),
+            ("clip_eps", lambda c: c.clip_eps > 0, "must be > 0"),
+            ("vf_coef", lambda c: c.vf_coef >= 0, "must be >= 0"),
+            ("ent_coef", lambda c: c.ent_coef >= 0, "must be >= 0"),
+            ("imitate_coef", lambda c: c.imitate_coef >= 0, "must be >= 0"),
+            ("imitate_frames", lambda c: c.imitate_frames >= 0, "must be >= 0 (frames)"),
+        ])
         EXPERTS, PRIVILEGED_EXPERTS = explorers.EXPERTS, explorers.PRIVILEGED_EXPERTS
         if self.imitate and self.imitate not in EXPERTS and self.imitate not in PRIVILEGED_EXPERTS:
             raise ValueError(f"PPOConfig.imitate: unknown expert {self.imitate!r}; valid: '' (none), "
@@ -96,19 +111,26 @@ def init_train_state(world, policy, optimiser, env_params, cfg, key):
     return TrainState(policy, optimiser.init(policy), env_state, obs, key, jnp.int32(0))
 
 
-def gae(reward, value, cut, last_value, gamma, lam):
+def gae(reward, value, done, bootstrap, last_value, gamma, lam):
     """Generalised advantage estimation over [T, ...] rewards and values (``lax.scan`` in reverse).
-    ``cut[t]``: the return ends after step t (its next value is not bootstrapped). Returns
-    (advantages, returns)."""
+    ``done[t]``: the episode ended after step t, so the value after it is ``bootstrap[t]`` (0 for a
+    terminal state; the value of its last observation for a time limit, a truncation) instead of
+    ``value[t + 1]`` (``last_value`` after the last step), and no advantage flows back across it.
+    Returns (advantages, returns)."""
     def body(carry, t):
         adv, next_value = carry
-        r, v, c = t
-        nonterminal = 1.0 - c.astype(jnp.float32)
-        delta = r + gamma * next_value * nonterminal - v
-        adv = delta + gamma * lam * nonterminal * adv
+        r, v, d, b = t
+        cont = 1.0 - d.astype(jnp.float32)
+        delta = r + gamma * (cont * next_value + (1.0 - cont) * b) - v
+        adv = delta + gamma * lam * cont * adv
         return (adv, v), adv
-    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (reward, value, cut), reverse=True)
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (reward, value, done, bootstrap),
+                          reverse=True)
     return adv, adv + value
+
+
+def _expand(mask, x):   # a [B] mask broadcast against a [B, ...] leaf
+    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
 
 
 def evaluate(policy, obs):
@@ -128,6 +150,11 @@ def make_update(world, optimiser, cfg, mesh=None):
         raise ValueError(f"PPOConfig.minibatches: num_steps ({T}) must be a multiple of minibatches ({mb})")
     axis = "data" if mesh is not None else None
     n_dev = 1 if mesh is None else mesh.devices.size
+    D = getattr(world.config, "decisions_per_episode", T)
+    if T > D:
+        raise ValueError(f"PPOConfig.num_steps: {T} decisions per rollout exceed an episode's {D} "
+                         "(world.episode_frames / frames_per_goal): a rollout holds at most one time limit "
+                         "per env, whose last observation its return bootstraps from")
     if cfg.num_envs % n_dev:
         raise ValueError(f"PPOConfig.num_envs: {cfg.num_envs} envs do not split over {n_dev} devices")
     n_local = cfg.num_envs // n_dev
@@ -139,6 +166,12 @@ def make_update(world, optimiser, cfg, mesh=None):
 
     def psum(x):
         return x if axis is None else jax.lax.psum(x, axis)
+
+    def masked_mean(mask, x):
+        """Device d's share of the mean of x over the masked entries of every device's minibatch:
+        pmean'd (as the gradients are), the mean over all of them (a local count would weight
+        the devices unequally)."""
+        return (mask * x).sum() * n_dev / jnp.maximum(psum(mask.sum()), 1.0)
 
     def env_keys(key):   # one key per local env, by its global index
         first = 0 if axis is None else jax.lax.axis_index(axis) * n_local
@@ -165,7 +198,7 @@ def make_update(world, optimiser, cfg, mesh=None):
 
     def rollout(ts, env_params):
         def step(carry, _):
-            env_state, obs, key = carry
+            env_state, obs, final_obs, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
             head, log_std, value = evaluate(ts.policy, obs)
             dist = goal_distribution(ts.policy)
@@ -181,17 +214,23 @@ def make_update(world, optimiser, cfg, mesh=None):
             if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
                 g, taught["expert_found"] = expert(obs, env_state, env_params)
                 taught["u_expert"] = dist.sample_of_goal(g, L)
-            obs2, env_state, reward, done, info = jax.vmap(world.step, (0, 0, 0, None))(
-                env_keys(k_env), env_state, goal, env_params)
+            k_step, k_reset = jax.vmap(jax.random.split, out_axes=1)(env_keys(k_env))
+            last, env_state, reward, done, info = jax.vmap(world.transition, (0, 0, 0, None))(
+                k_step, env_state, goal, env_params)
+            truncated = info["truncated"]   # a time limit: its return bootstraps from `last`
+            final_obs = jax.tree.map(lambda a, b: jnp.where(_expand(truncated, a), a, b), last, final_obs)
+            obs2, env_state = jax.vmap(world.auto_reset, (0, 0, 0, 0, None))(
+                k_reset, last, env_state, done, env_params)
             tr = dict(taught, obs=obs, u=u, logp=logp, value=value, reward=reward, done=done,
-                      success=info["success"], goal_std=jnp.exp(log_std).mean(-1),
+                      truncated=truncated, success=info["success"], goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
             if fallback_for is not None:
                 tr["own"] = ~found
-            return (env_state, obs2, key), tr
-        (env_state, obs, key), traj = jax.lax.scan(step, (ts.env_state, ts.obs, ts.key), None, T)
-        return env_state, obs, key, traj
+            return (env_state, obs2, final_obs, key), tr
+        (env_state, obs, final_obs, key), traj = jax.lax.scan(
+            step, (ts.env_state, ts.obs, ts.obs, ts.key), None, T)
+        return env_state, obs, final_obs, key, traj
 
     def loss_fn(policy, batch, imitate_coef):
         head, log_std, value = evaluate(policy, batch["obs"])
@@ -199,7 +238,7 @@ def make_update(world, optimiser, cfg, mesh=None):
         own = batch.get("own")
 
         def avg(x):   # over the policy's own decisions (all, without fallback_for); pmean'd: every device's
-            return x.mean() if own is None else (own * x).sum() / jnp.maximum(pmean(own.sum()), 1.0)
+            return x.mean() if own is None else masked_mean(own, x)
         logp = dist.log_prob(head, log_std, batch["u"])
         ratio = jnp.exp(logp - batch["logp"])
         adv = batch["adv"]
@@ -213,16 +252,18 @@ def make_update(world, optimiser, cfg, mesh=None):
         aux = dict(policy_loss=pg, value_loss=vf, entropy=ent, approx_kl=avg((ratio - 1) - jnp.log(ratio)))
         if expert is not None:
             found = batch["expert_found"].astype(jnp.float32)
-            nll = -jnp.sum(found * dist.log_prob(head, log_std, batch["u_expert"])) / jnp.maximum(found.sum(), 1.0)
+            nll = -masked_mean(found, dist.log_prob(head, log_std, batch["u_expert"]))
             total = total + imitate_coef * nll
             aux.update(imitation_nll=nll)
         return total, aux
 
     def update(ts, env_params):
-        env_state, obs, key, traj = rollout(ts, env_params)
+        env_state, obs, final_obs, key, traj = rollout(ts, env_params)
         _, _, last_value = evaluate(ts.policy, obs)
-        cut = traj["done"] & ~traj["success"] if cfg.success_continues else traj["done"]
-        adv, ret = gae(traj["reward"], traj["value"], cut, last_value, cfg.gamma, cfg.gae_lambda)
+        _, _, final_value = evaluate(ts.policy, final_obs)   # each env's (at most one) time limit
+        done = traj["done"] & ~traj["success"] if cfg.success_continues else traj["done"]
+        bootstrap = jnp.where(traj["truncated"], final_value[None], 0.0)
+        adv, ret = gae(traj["reward"], traj["value"], done, bootstrap, last_value, cfg.gamma, cfg.gae_lambda)
         data = dict(obs=traj["obs"], u=traj["u"], logp=traj["logp"], value=traj["value"],
                     adv=adv, ret=ret)   # leaves [T, n_local, ...]
         imitate_coef = 0.0
