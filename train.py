@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.procedural import generate_split
+from envs.procedural import generate_floors, generate_split
 from envs.pytree import replace
 from envs.world import EnvParams, World
 from lite_jax import checkpoint
@@ -35,8 +35,31 @@ from lite_jax.ppo import init_train_state, make_update, shard_train_state
 from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 
-def floor_bank(tc, world, split, start, count):
-    return EnvParams.from_floors(generate_split(tc.preset, split, start, count, M=world.config.M))
+def floor_bank(tc, world, indices):
+    """The training bank: floors ``indices`` of the train split. Resets draw from its first
+    train.floors; the other num_envs slots hold the floors of episodes still running."""
+    return EnvParams.from_floors(generate_floors(tc.preset, "train", indices, M=world.config.M),
+                                 reset_floors=tc.floors)
+
+
+def bank_start(tc, it):
+    """The first never-seen floor of iteration it's bank (refreshed every train.refresh_every)."""
+    return (it // tc.refresh_every) * tc.floors
+
+
+def initial_bank_index(tc, num_envs):
+    """Train-split indices of the first bank: its train.floors, then filler for the running slots."""
+    head = bank_start(tc, 1) + np.arange(tc.floors)
+    return np.concatenate([head, head[np.arange(num_envs) % tc.floors]])
+
+
+def refresh_bank(tc, it, index, floor_id):
+    """A bank refresh at iteration it, keeping every running episode on its own floor: (the new
+    bank's train-split indices, each env's slot in it). New episodes draw from train.floors
+    never-seen floors; env i's running episode continues on its floor, now at slot floors + i."""
+    floor_id = np.asarray(floor_id)
+    head = bank_start(tc, it) + np.arange(tc.floors)
+    return np.concatenate([head, index[floor_id]]), tc.floors + np.arange(floor_id.size, dtype=np.int32)
 
 
 def log_std_lr_scale(tc):
@@ -141,10 +164,18 @@ class MetricsLog:
             self.tb.close()
 
 
-def progress(it, total, m):
-    """One line per iteration; redrawn in place on a terminal."""
+def clock(seconds):
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 \
+        else f"{seconds // 60}:{seconds % 60:02d}"
+
+
+def progress(it, total, m, eta):
+    """One line per iteration with the elapsed time and the ETA (None: not known yet); redrawn in
+    place on a terminal."""
     done = int(24 * it / total)
-    line = (f"[{'#' * done}{'.' * (24 - done)}] {it}/{total}  frames {m['frames']:,}  "
+    line = (f"[{'#' * done}{'.' * (24 - done)}] {it}/{total}  {clock(m['seconds'])} "
+            f"ETA {'?' if eta is None else clock(eta)}  frames {m['frames']:,}  "
             f"{m['fps']:,.0f} f/s  ep CR {m['episode_coverage']:.3f}  reward {m['reward']:.3f}  "
             f"loss pi {m['policy_loss']:+.3f} v {m['value_loss']:.3f}  goal std {m['goal_std']:.3g}"
             + (f"  own {m['own_decisions']:.2f}" if "own_decisions" in m else ""))
@@ -159,6 +190,7 @@ def main(argv=None):
     ap.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     ap.add_argument("overrides", nargs="*", help="section.key=value")
     a = ap.parse_args(argv)
+    t_main = time.perf_counter()
     try:
         if a.resume:   # the run's own resolved config; overrides may extend it (e.g. iterations)
             with open(os.path.join(a.resume, "config.json")) as f:
@@ -179,9 +211,6 @@ def main(argv=None):
     except ValueError as e:
         sys.exit(f"train.py: {e}")
     run_dir = a.resume or a.run_dir or os.path.join("runs", f"{tc.policy}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if writer:
-        text = json.dumps(to_dict(cfg), indent=2).encode()
-        checkpoint.atomic_write(os.path.join(run_dir, "config.json"), lambda f: f.write(text))
 
     world = World(wc)
     key = jax.random.PRNGKey(tc.seed)
@@ -190,11 +219,18 @@ def main(argv=None):
         policy = initial_policy(dataclasses.replace(tc, init_from="") if a.resume else tc, wc, k_pol)
     except ValueError as e:
         sys.exit(f"train.py: {e}")
+    policy0 = policy   # the weights it started from, beside the trained ones in the final check
     opt = adamw(tc.lr, max_grad_norm=tc.max_grad_norm, lr_scale=log_std_lr_scale(tc))
 
-    def bank_start(it):   # the bank is refreshed with never-seen floors every refresh_every iterations
-        return (it // tc.refresh_every) * tc.floors
-    params = floor_bank(tc, world, "train", bank_start(1), tc.floors)
+    try:
+        update = jax.jit(make_update(world, opt, pc, mesh))
+    except ValueError as e:
+        sys.exit(f"train.py: {e}")
+    if writer:   # (every input checked: a bad one makes no run folder)
+        text = json.dumps(to_dict(cfg), indent=2).encode()
+        checkpoint.atomic_write(os.path.join(run_dir, "config.json"), lambda f: f.write(text))
+    bank_index = initial_bank_index(tc, pc.num_envs)
+    params = floor_bank(tc, world, bank_index)
     ts = init_train_state(world, policy, opt, params, pc, k_ts)
     done_its = 0
     state_path = os.path.join(run_dir, "state.npz")
@@ -203,12 +239,9 @@ def main(argv=None):
             sys.exit(f"train.py: {state_path} does not exist: nothing to resume")
         ts, meta = checkpoint.load(state_path, ts)
         done_its = int(meta["iteration"])
-        params = floor_bank(tc, world, "train", bank_start(done_its + 1), tc.floors)
+        bank_index = np.asarray(meta["bank"], np.int64)   # the running episodes' floors with it
+        params = floor_bank(tc, world, bank_index)
         print(f"resuming {run_dir} after iteration {done_its}")
-    try:
-        update = jax.jit(make_update(world, opt, pc, mesh))
-    except ValueError as e:
-        sys.exit(f"train.py: {e}")
     # committed to its device(s) from the start, as update's outputs are: a state that mixed
     # uncommitted leaves with committed ones (the annealed log_std below) compiled update twice
     ts = shard_train_state(ts, mesh) if mesh is not None else jax.device_put(ts, jax.devices()[0])
@@ -218,11 +251,15 @@ def main(argv=None):
           f"device(s); run dir {run_dir}")
 
     log = MetricsLog(run_dir, done_its) if writer else None
-    t_start = time.perf_counter()
+    t_start = t_saved = time.perf_counter()
+    first = None   # (iteration, seconds) at the end of this process's first iteration
     std0 = float(jnp.exp(policy.log_std[0]))
     for it in range(done_its + 1, tc.iterations + 1):
-        if bank_start(it) != bank_start(it - 1):
-            params = floor_bank(tc, world, "train", bank_start(it), tc.floors)
+        if bank_start(tc, it) != bank_start(tc, it - 1):
+            bank_index, slots = refresh_bank(tc, it, bank_index, host_copy(ts.env_state.floor_id))
+            params = floor_bank(tc, world, bank_index)
+            floor_id = jax.device_put(slots, ts.env_state.floor_id.sharding)
+            ts = replace(ts, env_state=replace(ts.env_state, floor_id=floor_id))
         if tc.goal_std_final > 0:
             log_std = ts.policy.log_std
             log_std = jax.device_put(jnp.full_like(log_std, np.log(annealed_goal_std(tc, it, std0))),
@@ -231,18 +268,37 @@ def main(argv=None):
         t0 = time.perf_counter()
         ts, m = update(ts, params)
         m = {k: float(v) for k, v in jax.device_get(m).items()}
+        bad = next((k for k in ("policy_loss", "value_loss", "imitation_nll", "approx_kl", "entropy")
+                    if k in m and not np.isfinite(m[k])), None)
+        if bad is not None:
+            sys.exit(f"train.py: iteration {it}: {bad} is {m[bad]}: training diverged; the last good "
+                     f"checkpoint stays in {run_dir}")
         dt = time.perf_counter() - t0
         m.update(iteration=it, frames=int(ts.frames), seconds=time.perf_counter() - t_start,
                  fps=pc.num_envs * pc.num_steps * wc.frames_per_goal / dt)
+        # the ETA from this process's iterations after its first (which compiled update)
+        first = first or (it, m["seconds"])
+        eta = (m["seconds"] - first[1]) / (it - first[0]) * (tc.iterations - it) if it > first[0] else None
         if writer:
             log.write(m)
-            progress(it, tc.iterations, m)
-        if it % tc.checkpoint_every == 0 or it == tc.iterations:
+            progress(it, tc.iterations, m, eta)
+        # by iteration, and by wall time (a kill loses at most checkpoint_minutes); one process
+        # decides for all of them: every process takes part in host_copy's collective
+        due = time.perf_counter() - t_saved >= 60 * tc.checkpoint_minutes
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+            due = bool(multihost_utils.broadcast_one_to_all(np.bool_(due)))
+        if it % tc.checkpoint_every == 0 or it == tc.iterations or due:
+            t_saved = time.perf_counter()
             host_ts = host_copy(ts)   # a collective on several hosts: every process takes part
+            bad = checkpoint.first_nonfinite(host_ts.policy)
+            if bad is not None:
+                sys.exit(f"train.py: iteration {it}: parameter {bad} is not finite: training diverged; "
+                         f"nothing saved, the last good checkpoint stays in {run_dir}")
             if writer:
                 meta = {"policy": tc.policy, "iteration": it, "frames": int(ts.frames), "config": to_dict(cfg)}
                 checkpoint.save(os.path.join(run_dir, "policy.npz"), host_ts.policy, meta)
-                checkpoint.save(state_path, host_ts, meta)
+                checkpoint.save(state_path, host_ts, dict(meta, bank=bank_index.tolist()))
     if not writer:
         return
     log.close()
@@ -250,24 +306,65 @@ def main(argv=None):
         print("train.eval_floors=0: no held-out comparison")
         return
     policy = ts.policy if mesh is None else jax.tree.map(jnp.asarray, host_copy(ts.policy))
-
-    # held-out comparison with the random-goal explorer on the same floors and seeds
-    val = floor_bank(tc, world, "val", 0, tc.eval_floors)
-    ids = jnp.arange(tc.eval_floors)
-
-    ev = jax.jit(lambda choose, k: run_episodes(world, val, choose, k, ids), static_argnums=0)
-    def as_trained(choose):   # ppo.fallback_for: only where that expert finds no goal, as in training
-        return with_fallback(EXPERTS[pc.fallback_for](world), wc.L, choose) if pc.fallback_for else choose
-    cr_policy = float(ev(as_trained(policy_goals(policy, wc)), k_eval)[0]["coverage_ratio"].mean())
-    cr_random = float(ev(as_trained(random_goals(wc.L)), k_eval)[0]["coverage_ratio"].mean())
-    verdict = "above" if cr_policy > cr_random else "NOT above"
-    summary = {"coverage_policy": cr_policy, "coverage_random": cr_random,
-               "frames": int(ts.frames), "seconds": time.perf_counter() - t_start}
-    text = json.dumps(summary, indent=2).encode()
+    final = held_out_check(world, tc, pc, policy, k_eval, initial=policy0)
+    final.update(frames=int(ts.frames), seconds=time.perf_counter() - t_main, **curve_tenths(log.path))
+    text = json.dumps(final, indent=2).encode()
     checkpoint.atomic_write(os.path.join(run_dir, "final.json"), lambda f: f.write(text))
     role = f" as {pc.fallback_for}'s fallback" if pc.fallback_for else ""
-    print(f"held-out val floors ({tc.eval_floors}): {tc.policy}{role} CR {cr_policy:.3f} vs random goals{role} "
-          f"CR {cr_random:.3f}: the policy is {verdict} the random-goal explorer")
+    print(f"held-out val floors ({final['floors']}, one episode each): {tc.policy}{role} CR "
+          f"{final['coverage_policy']:.3f} vs random goals{role} CR {final['coverage_random']:.3f}: margin "
+          f"{final['margin']:+.3f} ± {final['standard_error']:.3f} (standard error over floors): the policy is "
+          f"{VERDICTS[final['verdict']]} the random-goal explorer")
+    print(f"the weights it started from: CR {final['coverage_initial']:.3f} on the same episodes; episode CR in "
+          f"training {final['episode_coverage_first_tenth']:.3f} over its first tenth, "
+          f"{final['episode_coverage_last_tenth']:.3f} over its last; {clock(final['seconds'])} in all")
+    print(f"next: python eval.py --checkpoint {run_dir}        # evaluate it beside the baselines\n"
+          f"      python -m lite_jax.export {run_dir} BUNDLE   # export it for the runtime (ONNX included)")
+
+
+def curve_tenths(metrics_path):
+    """Mean episode CR (of the episodes that ended) over the first and the last tenth of a run's
+    iterations (metrics.jsonl)."""
+    with open(metrics_path) as f:
+        cr = np.array([json.loads(line)["episode_coverage"] for line in f], np.float64)
+    k = max(len(cr) // 10, 1)
+    mean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
+    return {"episode_coverage_first_tenth": mean(cr[:k]), "episode_coverage_last_tenth": mean(cr[-k:])}
+
+
+VERDICTS = {"above": "above", "level": "level with (within two standard errors of)", "below": "below"}
+
+
+def held_out_check(world, tc, pc, policy, key, initial=None):
+    """The policy (its goals as trained) and the random-goal explorer, one episode on each of the
+    same train.eval_floors held-out 'val' floors with the same seeds: per-floor CR, the paired
+    margin and its standard error (the floor as the unit), and the verdict: "above" / "below"
+    where the margin exceeds two standard errors, else "level". With ``initial`` (the weights
+    the run started from), their CR on the same episodes too: what the training itself added."""
+    wc = world.config
+    val = EnvParams.from_floors(generate_split(tc.preset, "val", 0, tc.eval_floors, M=wc.M))
+    ids = jnp.arange(tc.eval_floors)
+
+    def as_trained(choose):   # ppo.fallback_for: only where that expert finds no goal, as in training
+        return with_fallback(EXPERTS[pc.fallback_for](world), wc.L, choose) if pc.fallback_for else choose
+
+    def episodes(choose):
+        run = jax.jit(lambda *args: run_episodes(world, val, as_trained(choose(*args[:-1])), args[-1], ids)[0])
+        return lambda *args: np.asarray(run(*args)["coverage_ratio"], np.float64)
+    learned = episodes(lambda p: policy_goals(p, wc))   # one program for any weights
+    cr_policy = learned(policy, key)
+    cr_random = episodes(lambda: random_goals(wc.L))(key)
+    d = cr_policy - cr_random
+    margin, se = float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+    verdict = "above" if margin > 2 * se else "below" if margin < -2 * se else "level"
+    out = {"verdict": verdict, "margin": margin, "standard_error": se, "floors": int(d.size),
+           "coverage_policy": float(cr_policy.mean()), "coverage_random": float(cr_random.mean()),
+           "per_floor": {"policy": cr_policy.tolist(), "random": cr_random.tolist()}}
+    if initial is not None:
+        cr_initial = learned(initial, key)
+        out["coverage_initial"] = float(cr_initial.mean())
+        out["per_floor"]["initial"] = cr_initial.tolist()
+    return out
 
 
 if __name__ == "__main__":

@@ -380,17 +380,23 @@ def floor_key(preset_name, split, index):
     return jax.random.fold_in(jax.random.fold_in(base, split_id), index)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4))
-def _generate_batch(preset_name, split_id, start_index, count, M):
-    keys = jax.vmap(lambda i: floor_key(preset_name, split_id, i))(start_index + jnp.arange(count))
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _generate_batch(preset_name, split_id, indices, M):
+    keys = jax.vmap(lambda i: floor_key(preset_name, split_id, i))(indices)
     return jax.vmap(lambda k: generate_floor(k, preset_name, M))(keys)
 
 
 def generate_split(preset_name, split, start_index, count, M=None) -> Floor:
     """Floors start_index .. start_index + count - 1 of a split, batched (leading axis count);
     jitted, compiled once per (preset, count, M)."""
+    return generate_floors(preset_name, split, start_index + np.arange(count), M)
+
+
+def generate_floors(preset_name, split, indices, M=None) -> Floor:
+    """Floors ``indices`` (any int array) of a split, batched; the same floor for an index as
+    ``generate_split``'s. Compiled once per (preset, len(indices), M)."""
     M = M or PRESETS[preset_name].default_M
-    return _generate_batch(preset_name, jnp.int32(SPLITS[split]), jnp.int32(start_index), count, M)
+    return _generate_batch(preset_name, jnp.int32(SPLITS[split]), jnp.asarray(indices, jnp.int32), M)
 
 
 # ---------------------------------------------------------------------------------- preview

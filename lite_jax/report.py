@@ -32,31 +32,54 @@ COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 1
 
 # ----------------------------------------------------------------------------- tables
 
-def summarize(method, dataset, cr, ca, apl, success):
-    """A row from per-episode metrics: mean and (population) std over all episodes."""
+def summarize(method, dataset, cr, ca, apl, success, floor=None):
+    """A row from per-episode metrics: mean and (population) std over all episodes. ``floor``:
+    each episode's floor (or building), the unit its standard errors take (``clustered_se``);
+    None: every episode on a floor of its own."""
     row = {"method": method, "dataset": dataset, "episodes": int(np.size(cr)), "per_episode": {}}
     for name, v in zip(METRICS, (cr, ca, apl, success)):
         v = np.asarray(v, np.float64).ravel()
         row[name], row[name + "_std"] = float(v.mean()), float(v.std())
         row["per_episode"][name] = v.tolist()
+    if floor is not None:
+        row["per_episode"]["floor"] = np.asarray(floor).ravel().tolist()
     return row
+
+
+def clustered_se(x, cluster=None):
+    """Standard error of the mean of ``x`` with the cluster (the floor) as the unit: the sample std
+    of the clusters' means / sqrt(clusters). Seeds on one floor are not independent samples of
+    the floors, so counting each episode as one would overstate a margin. (Every cluster holds
+    as many episodes here: the mean of the cluster means is the mean.)"""
+    x = np.asarray(x, np.float64)
+    if cluster is None:
+        means = x
+    else:
+        ids, inv = np.unique(np.asarray(cluster), return_inverse=True)
+        means = np.bincount(inv, weights=x) / np.bincount(inv)
+    return float(means.std(ddof=1) / math.sqrt(means.size)) if means.size > 1 else float("nan")
 
 
 def paired(rows, reference, metrics=METRICS):
     """Each row's difference from the ``reference`` method's row of its data set, episode by
     episode (same floors, same seeds): per metric the mean difference and its standard error
-    (sample std / sqrt(n)). Far smaller than the std over floors, which the floors' own spread
-    dominates. Rows without a reference row of the same episodes are left out."""
+    with the floor as the unit (``clustered_se``; rows without floors: the episode). Far smaller
+    than the std over floors, which the floors' own spread dominates. Rows without a reference
+    row of the same episodes are left out."""
     ref = {r.get("dataset"): r for r in rows if r["method"] == reference}
     out = []
     for r in rows:
         base, n = ref.get(r.get("dataset")), len(r["per_episode"][metrics[0]])
         if base is None or r is base or n != len(base["per_episode"][metrics[0]]) or n < 2:
             continue
-        row = {"method": r["method"], "dataset": r.get("dataset"), "reference": reference, "episodes": n}
+        floor = r["per_episode"].get("floor")
+        if floor != base["per_episode"].get("floor"):
+            continue   # not the same episodes
+        row = {"method": r["method"], "dataset": r.get("dataset"), "reference": reference, "episodes": n,
+               "floors": len(set(floor)) if floor is not None else n}
         for m in metrics:
             d = np.asarray(r["per_episode"][m]) - np.asarray(base["per_episode"][m])
-            row[m], row[m + "_se"] = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+            row[m], row[m + "_se"] = float(d.mean()), clustered_se(d, floor)
         out.append(row)
     return out
 
@@ -67,7 +90,8 @@ def markdown_paired(rows, metrics=METRICS, digits=DIGITS):
     methods = list(dict.fromkeys(r["method"] for r in rows))
     by = {(r["method"], r["dataset"]): r for r in rows}
     head = ["Method"] + [f"{d} Δ{m}" if d else f"Δ{m}" for d in datasets for m in metrics]
-    lines = [f"Against {rows[0]['reference']}, episode by episode (± standard error):" if rows else "", "",
+    lines = [f"Against {rows[0]['reference']}, episode by episode (± standard error, the floor as the unit):"
+             if rows else "", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for meth in methods:
         cells = [f"{by[meth, d][m]:+.{digits[m]}f}(±{by[meth, d][m + '_se']:.{digits[m]}f})"
@@ -283,7 +307,8 @@ def figure3(curves, panel=(520, 340)):
     methods = list(dict.fromkeys(m for per in curves.values() for m in per))
     colours = {m: COLOURS[i % len(COLOURS)] for i, m in enumerate(methods)}
     w, h = panel
-    legend_h = 24 * math.ceil(len(methods) / 3) + 12
+    boxes, scale = legend_layout(methods, 2 * w)
+    legend_h = max([b[3] for b in boxes], default=0) + 12
     img = np.full((h * len(curves) + legend_h, 2 * w, 3), 255, np.uint8)
     for row, (dataset, per) in enumerate(curves.items()):
         names = list(per)
@@ -293,11 +318,31 @@ def figure3(curves, panel=(520, 340)):
                f"{dataset}: CR (%)", cols)
         _panel(img, w, row * h, w, h, frames, [per[m]["CA"] for m in names],
                f"{dataset}: CA (m^2)", cols)
-    for i, m in enumerate(methods):
-        x, y = 64 + (i % 3) * (2 * w - 80) // 3, h * len(curves) + 18 + 24 * (i // 3)
+    for m, (x, y0, _, y1) in zip(methods, boxes):
+        y = h * len(curves) + y1 - 6       # the text's baseline
         cv2.line(img, (x, y - 4), (x + 28, y - 4), colours[m], 3, cv2.LINE_AA)
-        cv2.putText(img, m, (x + 36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, m, (x + 36, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
     return img
+
+
+def legend_layout(labels, width, scale=0.5, margin=16):
+    """(boxes, font scale) of figure 3's legend: one (x0, y0, x1, y1) per label (a 28 px line, then
+    the label), y from the legend's top, in as many equal columns (at most 3) as the longest label
+    allows, every box inside [margin, width - margin]; a label too long for the width shrinks the font."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    avail = width - 2 * margin
+    text_w = max([cv2.getTextSize(m, font, scale, 1)[0][0] for m in labels], default=0)
+    while 36 + text_w > avail and scale > 0.05:   # (text width is not quite linear in the scale)
+        scale *= 0.97 * avail / (36 + text_w)
+        text_w = max(cv2.getTextSize(m, font, scale, 1)[0][0] for m in labels)
+    col_w = 36 + text_w + 24
+    cols = max(1, min(3, len(labels), avail // col_w))
+    col_w = avail // cols
+    boxes = []
+    for i, m in enumerate(labels):
+        x0, y0 = margin + (i % cols) * col_w, 6 + 24 * (i // cols)
+        boxes.append((x0, y0, x0 + 36 + cv2.getTextSize(m, font, scale, 1)[0][0], y0 + 24))
+    return boxes, scale
 
 
 def write_png(path, img):
@@ -368,12 +413,13 @@ def write_gif(path, frames, ms_per_frame=250, hold_ms=1500):
 
 # ----------------------------------------------------------------------------- Table III
 
-def summarize_multifloor(method, coverage, n_floors, frames, all_explored, floors_reached):
+def summarize_multifloor(method, coverage, n_floors, frames, all_explored, floors_reached, building=None):
     """A Table III row from per-building results: ``coverage`` [E, F] (CR of each floor; floors
     >= ``n_floors`` [E] are padding), ``frames`` [E] until AllExplored (or the budget),
     ``all_explored`` [E] and ``floors_reached`` [E]. CR is the mean (and population std) over
     every floor of every building, ``CR_floor<f>`` over the buildings with a floor f; Steps the
-    mean frames; SR the share of buildings where AllExplored came with every floor reached."""
+    mean frames; SR the share of buildings where AllExplored came with every floor reached.
+    ``building`` [E]: each episode's building, the unit of paired standard errors."""
     cov, n = np.asarray(coverage, np.float64), np.asarray(n_floors)
     real = np.arange(cov.shape[1])[None] < n[:, None]
     steps = np.asarray(frames, np.float64)
@@ -385,6 +431,8 @@ def summarize_multifloor(method, coverage, n_floors, frames, all_explored, floor
            # per building episode, for ``paired(rows, ref, TABLE3_PAIRED)``: CR the mean of its floors
            "per_episode": {"CR": (np.where(real, cov, 0).sum(1) / n).tolist(), "Steps": steps.tolist(),
                            "SR": done.astype(np.float64).tolist()}}
+    if building is not None:   # the unit of its standard errors
+        row["per_episode"]["floor"] = np.asarray(building).ravel().tolist()
     for f in range(cov.shape[1]):
         row[f"CR_floor{f}"] = float(cov[real[:, f], f].mean()) if real[:, f].any() else None
     return row

@@ -52,7 +52,15 @@ class GoalBandit:
         t = jax.random.randint(key, (2,), 2, self.config.L - 2)
         return self._obs(t), _State(t)
 
-    def step(self, key, state, action, params):
+    def transition(self, key, state, action, params):
         r = -jnp.linalg.norm(action - (state.target + 0.5)) / self.config.L
-        obs, new = self.reset(key, params)
-        return obs, new, r, jnp.bool_(True), {"coverage_ratio": -r, "success": jnp.bool_(False)}
+        info = {"coverage_ratio": -r, "success": jnp.bool_(False), "truncated": jnp.bool_(False)}
+        return self._obs(state.target), state, r, jnp.bool_(True), info
+
+    def auto_reset(self, key, obs, state, done, params):
+        return self.reset(key, params)
+
+    def step(self, key, state, action, params):
+        k_step, k_reset = jax.random.split(key)
+        obs, state, r, done, info = self.transition(k_step, state, action, params)
+        return self.auto_reset(k_reset, obs, state, done, params) + (r, done, info)

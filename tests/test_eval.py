@@ -282,6 +282,26 @@ def test_paired_differences_episode_by_episode():
     assert md.startswith("Against A, episode by episode") and "| B | +0.150(±0.050) | +0.0(±0.0) |" in md
 
 
+def test_paired_standard_errors_take_the_floor_as_the_unit():
+    """Two seeds on each of 3 floors: the standard error is over the 3 floors' mean differences,
+    not the 6 episodes (copying every episode would otherwise shrink it by sqrt 2)."""
+    floor = np.tile(np.arange(3), 2)                 # seed-major, then floor, as eval.py runs them
+    d = np.array([0.1, 0.3, 0.2, 0.3, 0.1, 0.4])      # B - A per episode
+    a = np.full(6, 0.5)
+    ones = np.ones(6)
+    rows = [report.summarize("A", "x", a, ones, ones, ones, floor=floor),
+            report.summarize("B", "x", a + d, ones, ones, ones, floor=floor)]
+    (p,) = report.paired(rows, "A")
+    means = np.array([0.2, 0.2, 0.3])                # per floor
+    np.testing.assert_allclose(p["CR_se"], means.std(ddof=1) / np.sqrt(3))
+    assert p["floors"] == 3 and p["episodes"] == 6
+    twice = [report.summarize(r["method"], "x", np.tile(r["per_episode"]["CR"], 2), np.ones(12), np.ones(12),
+                              np.ones(12), floor=np.tile(floor, 2)) for r in rows]
+    assert report.paired(twice, "A")[0]["CR_se"] == p["CR_se"]   # more seeds of the same floors: same unit
+    other = [rows[0], report.summarize("B", "x", a + d, ones, ones, ones, floor=np.arange(6))]
+    assert report.paired(other, "A") == []           # other floors: not the same episodes
+
+
 def test_paired_across_runs_of_the_same_episodes(tmp_path):
     """python -m lite_jax.report paired: rows of two runs (a shared row equal episode by episode)
     against a row of either; runs of other episodes are refused, naming the file and field."""

@@ -83,7 +83,8 @@ def test_load_any_reads_a_bundle_and_a_run_directory_alike(tmp_path):
         name, back, world, _, rules = load_any(str(tmp_path / path))
         assert name == "lite2d_global" and back.global_goal and world["M"] == 2 * L
         assert rules == {"floor": AS_TRAINED, "building": AS_TRAINED}   # trained without a snap
-        assert world["G"] == 2 * L      # saved without G: observed its training M        _same(policy, back)
+        assert world["G"] == 2 * L      # saved without G: observed its training M
+        _same(policy, back)
     with pytest.raises(BundleError, match="nothing.*does not exist"):
         load_any(str(tmp_path / "nothing"))
     checkpoint.save(str(tmp_path / "run" / "policy.npz"), policy, dict(meta, policy="lite3d"))

@@ -13,6 +13,7 @@ from lite_jax.config import load_config
 from lite_jax.optim import adamw
 from lite_jax.policies import Lite2D, make_policy
 from lite_jax.ppo import PPOConfig, gae, init_train_state, make_update
+from envs.world import World
 from tests.helpers import GoalBandit
 
 
@@ -196,29 +197,58 @@ def test_a_goal_distribution_inverts_its_squash():
                                    np.asarray(goal), rtol=0, atol=2e-3)
 
 
-def gae_numpy(reward, value, cut, last_value, gamma, lam):
+def gae_numpy(reward, value, done, truncated, final_value, last_value, gamma, lam):
+    """Per env: a time-limited step's return is r + gamma V(its last observation); a terminal one's r."""
     adv, a, nxt = np.zeros_like(reward), 0.0, last_value
     for t in reversed(range(len(reward))):
-        keep = 0.0 if cut[t] else 1.0
-        a = reward[t] + gamma * nxt * keep - value[t] + gamma * lam * keep * a
+        if done[t]:
+            target, a = reward[t] + gamma * (final_value if truncated[t] else 0.0), 0.0
+        else:
+            target = reward[t] + gamma * nxt
+        a = target - value[t] + gamma * lam * a
         adv[t], nxt = a, value[t]
     return adv, adv + value
 
 
-def test_gae_matches_numpy_and_a_success_that_continues_bootstraps():
+def test_gae_bootstraps_time_limits_as_numpy_does():
     rng = np.random.default_rng(0)
     T, B = 12, 5
     r, v = rng.normal(size=(T, B)).astype(np.float32), rng.normal(size=(T, B)).astype(np.float32)
-    last, cut = rng.normal(size=B).astype(np.float32), rng.random((T, B)) < 0.3
-    adv, ret = gae(r, v, cut, last, 0.99, 0.95)
+    last, final = rng.normal(size=B).astype(np.float32), rng.normal(size=B).astype(np.float32)
+    done = rng.random((T, B)) < 0.3
+    truncated = done & (rng.random((T, B)) < 0.5)
+    boot = np.where(truncated, final[None], 0.0).astype(np.float32)
+    adv, ret = gae(r, v, done, boot, last, 0.99, 0.95)
     for b in range(B):
-        ref_adv, ref_ret = gae_numpy(r[:, b], v[:, b], cut[:, b], last[b], 0.99, 0.95)
+        ref_adv, ref_ret = gae_numpy(r[:, b], v[:, b], done[:, b], truncated[:, b], final[b], last[b], 0.99, 0.95)
         np.testing.assert_allclose(np.asarray(adv)[:, b], ref_adv, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(ret)[:, b], ref_ret, rtol=1e-5, atol=1e-5)
-    # an uncut step sees the next step's value: the advantage differs from the cut one by gamma V'
-    uncut, _ = gae(r, v, np.zeros_like(cut), last, 0.99, 0.0)
-    cut_all, _ = gae(r, v, np.ones_like(cut), last, 0.99, 0.0)
-    np.testing.assert_allclose(np.asarray(uncut - cut_all)[:-1], 0.99 * v[1:], rtol=1e-5, atol=1e-5)
+    # a time limit's one-step return is r + gamma V(last observation), a terminal state's r
+    _, ret1 = gae(r, v, np.ones_like(done), boot, last, 0.99, 0.0)
+    np.testing.assert_allclose(np.asarray(ret1), r + 0.99 * boot, rtol=1e-5, atol=1e-5)
+    assert truncated.any() and (done & ~truncated).any()
+
+
+def test_a_rollout_bootstraps_the_time_limit_from_the_last_observation():
+    """The world's time limit (info "truncated") is not a terminal state: a one-decision episode
+    that always ends at its frame budget gets returns r + gamma V(last obs), so the value learns
+    the discounted sum (-> r / (1 - gamma) for a constant reward), not r."""
+    class TimeLimited(GoalBandit):
+        def transition(self, key, state, action, params):
+            obs, state, _, done, info = super().transition(key, state, action, params)
+            return obs, state, jnp.float32(1.0), done, dict(info, truncated=params)
+    env, opt = TimeLimited(), adamw(3e-3, max_grad_norm=10.0)
+    policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=16)
+    cfg = PPOConfig(num_envs=8, num_steps=4, epochs=2, minibatches=1, gamma=0.5, gae_lambda=1.0)
+    update = jax.jit(make_update(env, opt, cfg))
+    values = {}
+    for truncated in (False, True):
+        ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(1))
+        for _ in range(15):
+            ts, _ = update(ts, jnp.bool_(truncated))
+        values[truncated] = float(jax.vmap(ts.policy)(ts.obs.maps, ts.obs.orientation)[2].mean())
+    # reward 1 per step: terminal -> V = 1; time limit -> V = 1 / (1 - 0.5) = 2
+    assert abs(values[False] - 1.0) < 0.25 and values[True] > 1.5, values
 
 
 def test_success_continues_changes_the_update_only_after_successes():
@@ -226,8 +256,8 @@ def test_success_continues_changes_the_update_only_after_successes():
     differs exactly when the task reports them (here the env params say whether it does: one
     program per setting for both)."""
     class Bandit(GoalBandit):
-        def step(self, key, state, action, params):
-            out = super().step(key, state, action, params)
+        def transition(self, key, state, action, params):
+            out = super().transition(key, state, action, params)
             return out[:4] + (dict(out[4], success=params),)
     env, opt = Bandit(), adamw(1e-3, max_grad_norm=1.0)
     policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=16)
@@ -262,7 +292,7 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(None, ["world.bogus=1"])
     with pytest.raises(ValueError, match="ppo.num_envs"):
         load_config(None, ["ppo.num_envs=many"])
-    with pytest.raises(ValueError, match="M must be a multiple of L"):
+    with pytest.raises(ValueError, match="WorldConfig.L: L=100 does not fit M=480"):
         load_config(None, ["world.L=100"])
     with pytest.raises(ValueError, match=r"TrainConfig.eval_floors: must be >= 0"):
         load_config(None, ["train.eval_floors=-1"])
@@ -281,6 +311,27 @@ def test_config_errors_name_the_key(tmp_path):
 TINY = ["world.L=48", "world.M=240", "world.episode_frames=100", "world.n_rays=32",
         "ppo.num_envs=2", "ppo.num_steps=2", "ppo.epochs=1", "ppo.minibatches=1",
         "train.floors=4", "train.refresh_every=2", "train.eval_floors=2", "train.checkpoint_every=1"]
+
+
+def test_a_bank_refresh_keeps_every_running_episode_on_its_floor():
+    """train.py's refresh swaps in never-seen floors for new episodes, while each env's running
+    episode keeps its true map (before, its floor id named another floor of the new bank)."""
+    import train
+    cfg = load_config(None, TINY + ["ppo.num_envs=6"])
+    wc, tc = cfg["world"], cfg["train"]
+    world = World(wc)
+    index = train.initial_bank_index(tc, 6)
+    old = train.floor_bank(tc, world, index)
+    reset = jax.jit(jax.vmap(world.reset, (0, None)))   # one program for both banks
+    _, state = reset(jax.random.split(jax.random.PRNGKey(0), 6), old)
+    new_index, slots = train.refresh_bank(tc, tc.refresh_every, index, state.floor_id)
+    new = train.floor_bank(tc, world, new_index)
+    before = np.asarray(old.floors.cells)[np.asarray(state.floor_id)]
+    np.testing.assert_array_equal(np.asarray(new.floors.cells)[slots], before)
+    assert not set(new_index[:tc.floors]) & set(index[:tc.floors])   # new episodes: never-seen floors
+    drawn = np.concatenate([reset(jax.random.split(jax.random.PRNGKey(k), 6), new)[1].floor_id
+                            for k in range(1, 5)])
+    assert drawn.max() < tc.floors and len(set(drawn.tolist())) > 1
 
 
 def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):

@@ -41,6 +41,32 @@ assert moved > 1e-4, moved   # the update did change the parameters
 print("ok")
 """
 
+# imitation of an expert that labels some decisions only, unevenly over the devices: the loss is
+# normalised by the labelled decisions of all of them (a local count weights devices unequally)
+IMITATE = r"""
+from lite_jax import explorers
+
+def bandit_expert(world):
+    def target(maps):
+        r, c = jnp.unravel_index(jnp.argmax(maps[1]), maps[1].shape)
+        return jnp.stack([c, r]).astype(jnp.float32) + 0.5, c < 6
+    return target
+
+explorers.EXPERTS["bandit"] = bandit_expert
+cfg = PPOConfig(num_envs=8, num_steps=4, epochs=1, minibatches=2, imitate="bandit", imitate_frames=10 ** 6)
+policy = make_policy("lite2d", jax.random.PRNGKey(0), 16, channels=(8, 8, 8, 8), d=16, depth=1, heads=2)
+ts = init_train_state(env, policy, opt, None, cfg, jax.random.PRNGKey(2))
+a, ma = jax.jit(make_update(env, opt, cfg))(ts, None)
+b, mb = jax.jit(make_update(env, opt, cfg, mesh))(shard_train_state(ts, mesh), None)
+assert 0.1 < float(ma["expert_found"]) < 0.9, ma["expert_found"]
+for x, y in zip(jax.tree.leaves(a.policy), jax.tree.leaves(b.policy)):
+    x, y = np.asarray(x), np.asarray(y)
+    err = np.max(np.abs(x.astype(float) - y.astype(float)), initial=0.0)
+    assert err <= 1e-4 * (1 + np.max(np.abs(x), initial=0.0)), err
+assert np.allclose(float(ma["imitation_nll"]), float(mb["imitation_nll"]), rtol=1e-3), (ma, mb)
+print("ok")
+"""
+
 
 def on_four_devices(code):
     """Run ``code`` in a fresh interpreter with 4 virtual CPU devices; each of its checks prints "ok" at its end."""
@@ -79,4 +105,4 @@ def test_sharded_update_and_evaluation_equal_single_device():
     """Equal updates over two iterations (optimiser state included): the single-device learner's
     tests (test_ppo) then hold for the sharded one; and equal evaluation episodes. One interpreter
     for both (each start imports jax and the project again)."""
-    on_four_devices(CHECK + EVAL)
+    on_four_devices(CHECK + IMITATE + EVAL)

@@ -263,5 +263,5 @@ def test_trained_world_keeps_the_checkpoints_global_scale():
     assert trained_world({"L": 240, "M": 480})["G"] == 480                  # saved before G
     assert trained_world({"L": 240, "M": 480, "G": 0})["G"] == 480
     assert trained_world({"L": 240, "M": 960, "G": 480})["G"] == 480
-    with pytest.raises(ValueError, match="G must be 0 or a multiple of L"):
+    with pytest.raises(ValueError, match="WorldConfig.G: must be 0 or a multiple of L"):
         WorldConfig(L=48, M=96, G=72)
