@@ -1,8 +1,9 @@
 """Evaluate explorers on held-out floors: the paper's Table I (and II), figure 3 and episode videos.
 
-  python eval.py                          # the baselines on 8 small procedural test floors (CPU, minutes)
+  python eval.py                          # the baselines and the shipped LITE-2D, LITE-2D imitation and ANS Global
+                                          # bundles on 8 hm3d test floors (the bundles' training preset; CPU, minutes)
   python eval.py --checkpoint runs/lite2d-.../policy.npz --datasets hm3d,mp3d --floors 100 --seeds 0,1,2
-  python eval.py --checkpoint a/policy.npz --checkpoint b/policy.npz --table2   # the ablations
+  python eval.py --checkpoint lite_jax/bundles/lite2d --checkpoint lite_jax/bundles/lite2d_no_attention  # + Table II
   python eval.py --datasets ../shared/data/dungeon/train --methods nearest_frontier,rh_nbv
 
 Methods: the random-goal explorer, Nearest Frontier, Utility Frontier, RH-NBV and learned policies
@@ -42,11 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import safe_yaml
 from envs.benchmark import append_rows, commit, machine
 from envs.building import stack_buildings
 from envs.depth import CAMERA_PITCH_DEG
 from envs.floor import FloorError, stack_floors
-from envs.maps import load_map_folder
+from envs.maps import belief_labels, fit_M, load_map_folder, map_files, save_ros_map
 from envs.mesh_import import MESH_EXTENSIONS, UP_CHOICES, load_building_meshes
 from envs.multifloor import (SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes,
                              topology_for)
@@ -54,6 +56,7 @@ from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
 from lite_jax.bundle import BundleError, load_any
+from lite_jax.config import _coerce
 from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
                                 baseline, check_oracle_constants, oracle_label)
 from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
@@ -66,6 +69,7 @@ PAPER_WORLD = WorldConfig()                                   # L=240, M=480, 10
 # multi-floor on CPU: small buildings and the paper's L (the planner plans inside the local map: a 6 m
 # one often cannot route to a stair round a detour)
 MULTI_FLOOR_WORLD = WorldConfig(L=240, M=240, episode_frames=500)
+ABLATIONS = ("lite2d_no_attention", "lite2d_no_orientation")   # of lite2d (Table II; and lite2d at frontier_weight 0)
 TRAINING_ONLY = ("M", "d_min", "d_max", "frontier_weight", "area_scale", "success_bonus")   # no effect on metrics
 
 
@@ -76,6 +80,12 @@ class Checkpoint:
     world: WorldConfig
     preset: str
     rules: dict        # {"floor" | "building": rollout.GoalRule}: how its goals are read by default
+    name: str = ""     # the policy (lite_jax.policies.POLICIES)
+
+    @property
+    def ablation(self):
+        """Whether this is one of Table II's ablations of LITE-2D."""
+        return self.name in ABLATIONS or (self.name == "lite2d" and self.world.frontier_weight == 0)
 
 
 @dataclasses.dataclass
@@ -111,7 +121,7 @@ def load_checkpoints(paths):
         label = POLICY_LABELS.get(name, name)
         if name == "lite2d" and cfg.frontier_weight == 0:
             label = "LITE-2D w.o. Frontier"
-        out.append(Checkpoint(label, policy, cfg, preset, rules))
+        out.append(Checkpoint(label, policy, cfg, preset, rules, name))
         diff = [f.name for f in dataclasses.fields(cfg) if f.name not in TRAINING_ONLY
                 and getattr(cfg, f.name) != getattr(out[0].world, f.name)]
         if diff:
@@ -132,18 +142,30 @@ def world_overrides(pairs):
         k, _, v = kv.partition("=")
         if k not in default or k == "M":
             fail(f"--set {kv}: unknown world key {k!r}; valid: {', '.join(f for f in default if f != 'M')}")
-        kind = type(default[k])
-        try:
-            out[k] = kind(v)
-        except ValueError:
-            fail(f"--set {kv}: expected {kind.__name__}")
+        try:   # as train.py's world.KEY=VALUE: YAML read, no silent truncation (3.7 is no int)
+            out[k] = _coerce(f"--set {k}", safe_yaml.load(v) if v else v, default[k])
+        except ValueError as e:
+            fail(e)
+    try:
+        dataclasses.replace(WorldConfig(), **{k: v for k, v in out.items() if k not in ("L", "G")})
+    except ValueError as e:
+        fail(f"--set: {e}")
     return out
 
 
 def load_dataset(name, a, checkpoints):
     """The floors of a data set and the world they run in (a checkpoint's L, the data set's M)."""
     base = checkpoints[0].world if checkpoints else SMALL_WORLD if name == "small" else PAPER_WORLD
-    M = PRESETS[name].default_M if name in PRESETS else a.map_M or 480
+    M = PRESETS[name].default_M if name in PRESETS else a.map_M
+    if M is None:   # --map-M auto: the smallest multiple of L holding every map and the training M
+        L, train_M = world_overrides(a.set).get("L", base.L), max([0] + [c.world.M for c in checkpoints])
+        try:
+            M, big = fit_M(map_files(name)[:a.floors], L, train_M, world_overrides(a.set).get("cell_size", base.cell_size))
+        except FloorError as e:
+            subs = sorted(p.name for p in Path(name).iterdir() if p.is_dir())
+            fail(f"{e}" + (f" (subfolders: {', '.join(subs[:5])})" if subs else ""))
+        print(f"{name}: --map-M auto: M={M}, the smallest multiple of L={L} holding the largest map "
+              f"({big[0]} x {big[1]} cells)" + (f" and the checkpoints' training M={train_M}" if train_M else ""))
     try:
         world = World(dataclasses.replace(base, **world_overrides(a.set), M=M))
     except ValueError as e:
@@ -228,7 +250,7 @@ def sweep(methods, datasets, seeds, n_video=0, mesh=None, trace=None):
                                 int(ends[j])) for j in range(n_rec)]
             cur = {k: np.concatenate([s[k] for s in per_seed], axis=1) for k in per_seed[0]}
             rows.append(report.summarize(label, ds.name, *(cur[k][-1] for k in (
-                "coverage_ratio", "coverage_area", "apl", "success"))))
+                "coverage_ratio", "coverage_area", "apl", "success")), floor=np.tile(np.arange(F), len(seeds))))
             curves.setdefault(ds.name, {})[label] = {
                 "frames": ((np.arange(c.decisions_per_episode) + 1) * c.frames_per_goal).tolist(),
                 "CR": cur["coverage_ratio"].mean(1).tolist(), "CA": cur["coverage_area"].mean(1).tolist()}
@@ -320,7 +342,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         cat = {k: np.concatenate([o[k] for o in outs]) for k in
                ("coverage", "frames", "all_explored", "floors_reached")}
         rows.append(report.summarize_multifloor(label, cat["coverage"], np.tile(n_floors, len(seeds)),
-                                                cat["frames"], cat["all_explored"], cat["floors_reached"]))
+                                                cat["frames"], cat["all_explored"], cat["floors_reached"],
+                                                building=np.tile(np.arange(B), len(seeds))))
         per_building[label] = [{"seed": s, "building": j, "floors": int(n_floors[j]),
                                 "coverage": o["coverage"][j, :n_floors[j]].tolist(),
                                 "frames": int(o["frames"][j]), "all_explored": bool(o["all_explored"][j]),
@@ -341,6 +364,11 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
     cells, floor_z = np.asarray(batch.cells), np.asarray(batch.floor_z)
     tol = mfw.fst.config.floor_tol_m
     for label, j, t, w in pictures:
+        if a.save_maps:   # every floor node the episode mapped, in the building's world frame
+            o = np.asarray(batch.origin[j], np.float64)
+            for i in np.nonzero(np.asarray(t.seen))[0]:
+                save_ros_map(os.path.join(out, "maps", f"{slug(label)}-{j}-node{i}.yaml"),
+                             belief_labels(np.asarray(t.belief[i])), cfg.cell_size, (o[0], o[1], 0.0))
         box = report.building_box(cells[j])
         node = list(report.node_floors(t, floor_z[j], tol))
         for f in range(n_floors[j]):                  # a floor never reached: its map, nothing seen
@@ -377,6 +405,33 @@ def learned_methods(checkpoints, rule, setting):
             for c in checkpoints for r in [rule or c.rules[setting]]]
 
 
+def whole(least):
+    """An argparse type: an integer >= ``least`` (no silent truncation: 3.7 is refused)."""
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{safe_yaml.cut(text)!r}: expected an integer >= {least}") from None
+        if v < least:
+            raise argparse.ArgumentTypeError(f"{v}: expected an integer >= {least}")
+        return v
+    parse.__name__ = f"integer >= {least}"
+    return parse
+
+
+def map_M(text):
+    """--map-M: a positive integer, or "auto" (None)."""
+    if text == "auto":
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer or 'auto'")
+    return v
+
+
 def slug(text):
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
@@ -395,20 +450,25 @@ def main(argv=None):
                     "folders (default: small, or the checkpoint's training preset)")
     ap.add_argument("--preset", help="a single procedural data set (as --datasets)")
     ap.add_argument("--split", default="test", choices=["train", "val", "test"])
-    ap.add_argument("--floors", type=int, default=8, help="floors (or maps) per data set")
+    ap.add_argument("--floors", type=whole(1), default=8, help="floors (or maps) per data set")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (one episode per floor each)")
-    ap.add_argument("--map-M", type=int, default=None,
-                    help="global map size M for map folders (default 480) and --multi-floor buildings "
+    ap.add_argument("--map-M", type=map_M, default=None, metavar="M|auto",
+                    help="global map size M for map folders (default auto: the smallest multiple of L "
+                    "holding every map and the checkpoints' training M) and --multi-floor buildings "
                     "(default: the preset's M, or the checkpoints' training M if larger, so a learned "
                     "policy reads its global channels at the scale it was trained on; --meshes: the "
                     "smallest multiple of L holding every footprint and that training M)")
+    ap.add_argument("--save-maps", action="store_true",
+                    help="also write each recorded episode's (--video) final explored map in ROS map_server "
+                    "format (maps/*.yaml + .pgm, trinary, Nav2 reads them)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a WorldConfig override for every data set (repeatable), "
                     "e.g. --set episode_frames=1000")
     ap.add_argument("--out", help="run folder (default runs/eval-<time>)")
-    ap.add_argument("--video", type=int, default=1, help="episodes per method and data set to record")
+    ap.add_argument("--video", type=whole(0), default=1, help="episodes per method and data set to record")
     ap.add_argument("--table2", action="store_true",
-                    help="also write table2.md of the LITE-2D rows (automatic with 2+ of them)")
+                    help="require table2.md: LITE-2D and its ablations (written whenever an ablation and "
+                    "another of them are given)")
     ap.add_argument("--paired-with", default="nearest_frontier", metavar="METHOD",
                     help="paired.md compares every row with this baseline's, episode by episode "
                     "(default: %(default)s; it must be among --methods for the table)")
@@ -423,21 +483,21 @@ def main(argv=None):
     ap.add_argument("--oracle-path-offset-m", type=float, default=ORACLE_PATH_OFFSET_M, metavar="M",
                     help="oracle_frontier's score is (cells + 1) / (path + M) (default %(default)s; smaller "
                     "charges the path more; as ppo.oracle_path_offset_m)")
-    ap.add_argument("--devices", type=int, default=1,
+    ap.add_argument("--devices", type=whole(0), default=1,
                     help="split each batch of floors over this many devices (0: all)")
     mf = ap.add_argument_group("multi-floor (Table III)")
     mf.add_argument("--multi-floor", action="store_true",
                     help="explore buildings with every method inside the floor-stair topology")
-    mf.add_argument("--buildings", type=int, help="buildings of the split (default 4), or the first "
+    mf.add_argument("--buildings", type=whole(1), help="buildings of the split (default 4), or the first "
                     "N of --meshes (default: all)")
     mf.add_argument("--meshes", metavar="PATH", help="real buildings instead of procedural ones: a mesh "
                     f"file ({', '.join(MESH_EXTENSIONS)}; metres) or a folder of them (envs.mesh_import)")
     mf.add_argument("--up", default="auto", choices=UP_CHOICES,
                     help="the meshes' up axis (default: found from their horizontal surfaces)")
-    mf.add_argument("--floors-per-building", type=int, help="floors of each building (default: 2-4, drawn)")
+    mf.add_argument("--floors-per-building", type=whole(1), help="floors of each building (default: 2-4, drawn)")
     mf.add_argument("--sensing", default="2d", choices=SENSING,
                     help="the 2D raycaster, or the mjx depth camera with semantic mapping")
-    mf.add_argument("--frames-per-floor", type=int,
+    mf.add_argument("--frames-per-floor", type=whole(1),
                     help="frame budget per floor (default 1.5 x the world's episode_frames)")
     mf.add_argument("--camera-pitch", type=float, default=CAMERA_PITCH_DEG,
                     help="depth camera down-tilt in degrees (default %(default)s)")
@@ -472,9 +532,10 @@ def main(argv=None):
     checkpoints = load_checkpoints(a.checkpoint)
     if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:
         fail(f"--set L: the checkpoints' policies take L={checkpoints[0].world.L}")
-    n_lite = sum(c.label.startswith("LITE-2D") for c in checkpoints)
-    if a.table2 and not n_lite:
-        fail("--table2 needs LITE-2D checkpoints (--checkpoint)")
+    family = [c for c in checkpoints if c.name in ("lite2d",) + ABLATIONS]   # Table II: LITE-2D and its ablations
+    if a.table2 and not any(c.ablation for c in family):
+        fail("--table2 needs LITE-2D checkpoints (--checkpoint), with an ablation among them: "
+             f"{', '.join(ABLATIONS)} or lite2d trained with world.frontier_weight=0")
     ds_names = (a.datasets.split(",") if a.datasets else [a.preset] if a.preset
                 else [checkpoints[0].preset] if checkpoints else ["small"])
     for n in ds_names:
@@ -511,8 +572,9 @@ def main(argv=None):
     report.write_text(os.path.join(out, "table.md"), table)
     report.write_text(os.path.join(out, "table.csv"), report.csv_text(rows))
     report.write_png(os.path.join(out, "figure3.png"), report.figure3(curves))
-    table2 = report.markdown([r for r in rows if r["method"].startswith("LITE-2D")], std=False) \
-        if a.table2 or n_lite >= 2 else None
+    family_rows = {m for m, _ in learned_methods(family, rule, "floor")}
+    table2 = report.markdown([r for r in rows if r["method"] in family_rows], std=False) \
+        if any(c.ablation for c in family) and len(family) >= 2 else None
     if table2:
         report.write_text(os.path.join(out, "table2.md"), table2)
     pairs, paired_md = write_paired(out, rows, a.paired_with)
@@ -520,9 +582,14 @@ def main(argv=None):
     if trace_md:
         report.write_text(os.path.join(out, "goal_trace.md"), trace_md)
     for label, dataset, j, cells, snaps, ends in videos:
-        fpg = next(ds.world.config.frames_per_goal for ds in datasets if ds.name == dataset)
-        frames = report.episode_video(cells, snaps, ends, f"{label} on {dataset}, floor {j}", fpg)
+        ds = next(ds for ds in datasets if ds.name == dataset)
+        frames = report.episode_video(cells, snaps, ends, f"{label} on {dataset}, floor {j}",
+                                      ds.world.config.frames_per_goal)
         report.write_gif(os.path.join(out, f"video-{slug(label)}-{slug(dataset)}-{j}.gif"), frames)
+        if a.save_maps:   # the belief after the episode's last decision, in the floor's world frame
+            belief = snaps["belief"][min(ends, len(snaps["belief"]) - 1)]
+            save_ros_map(os.path.join(out, "maps", f"{slug(label)}-{slug(dataset)}-{j}.yaml"), belief_labels(belief),
+                         ds.world.config.cell_size, np.asarray(ds.params.floors.origin[j], np.float64))
     wall = time.perf_counter() - t_start
     results = {
         "argv": sys.argv[1:] if argv is None else list(argv), "machine": machine(), "commit": commit(),

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 from scipy import ndimage, sparse
 
+from envs import safe_yaml
 from envs.floor import AGENT_RADIUS, CELL_SIZE, FloorError, make_floor
+from envs.safe_yaml import cut, short
 
 FREE, OCC, UNKNOWN = 0, 1, 2
 ROS_MODES = ("trinary", "scale", "raw")
@@ -30,12 +31,26 @@ LIGHT_GREY = 161       # grey >= this is free floor (midway between wall 127 and
 
 _WS = b" \t\r\n\v\f"
 
+# Caps checked before anything is decoded or allocated (a header may claim any size)
+MAX_PIXELS = 1 << 25          # pixels of a source image (33,554,432: e.g. 5792 x 5792)
+MAX_CELLS = 16384             # cells along a side of the resampled map
+MAX_YAML_BYTES = 1 << 20      # a map YAML file
+
+
+def _check_size(path, w, h, what):
+    if w * h > MAX_PIXELS:
+        raise FloorError(f"{path}: {what} header says {w} x {h} pixels, more than this loader's "
+                         f"limit of {MAX_PIXELS:,} pixels (envs.maps.MAX_PIXELS)")
+
 
 # ----------------------------------------------------------------------------- image readers
 
 def read_pgm(path):
     """A PGM (P5 binary or P2 ascii, maxval 1..65535) as float grey values scaled to 0..255."""
-    data = Path(path).read_bytes()
+    with open(path, "rb") as f:
+        data = f.read(16 * MAX_PIXELS + 4096)   # ascii P2 pixels: up to 6 bytes and a space each
+    if len(data) > 16 * MAX_PIXELS + 4095:
+        raise FloorError(f"{path}: larger than any PGM of at most {MAX_PIXELS:,} pixels (envs.maps.MAX_PIXELS)")
     if data[:2] not in (b"P5", b"P2") or len(data) < 3 or data[2] not in _WS + b"#":
         raise FloorError(f"{path}: wrong magic number {data[:3]!r} for a PGM file; "
                          f"expected b'P5' (binary) or b'P2' (ascii) followed by whitespace")
@@ -54,10 +69,10 @@ def read_pgm(path):
         if not token:
             raise FloorError(f"{path}: truncated PGM header: no {name}; expected "
                              f"'width height maxval' after the magic number")
-        if not token.isdigit():
-            token = token.decode(errors="replace")
+        if not token.isdigit() or len(token) > 12:
+            token = token[:40].decode(errors="replace")
             raise FloorError(f"{path}: bad PGM header: {name} is {token!r}; "
-                             f"expected a positive integer")
+                             f"expected a positive integer (at most 12 digits)")
         fields.append(int(token))
     w, h, maxval = fields
     if w == 0 or h == 0:
@@ -65,6 +80,7 @@ def read_pgm(path):
                          f"expected a positive width and height")
     if not 1 <= maxval <= 65535:
         raise FloorError(f"{path}: bad PGM maxval {maxval}; expected 1..65535")
+    _check_size(path, w, h, "PGM")
     if pos >= len(data) or data[pos] not in _WS:
         raise FloorError(f"{path}: truncated PGM: no pixel data after the header "
                          f"({w} x {h}, maxval {maxval})")
@@ -92,22 +108,74 @@ def read_pgm(path):
     return vals.reshape(h, w).astype(np.float64) * (255.0 / maxval)
 
 
+def raster_size(head):
+    """(width, height) from the first bytes of a PNG, BMP, JPEG or (classic) TIFF file; None if
+    they hold no such header. Read before decoding: a header may claim any size."""
+    if head[:8] == b"\x89PNG\r\n\x1a\n":
+        return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")) \
+            if len(head) >= 24 and head[12:16] == b"IHDR" else None
+    if head[:2] == b"BM" and len(head) >= 26:
+        if int.from_bytes(head[14:18], "little") == 12:      # OS/2 BITMAPCOREHEADER
+            return int.from_bytes(head[18:20], "little"), int.from_bytes(head[20:22], "little")
+        w, h = (int.from_bytes(head[i:i + 4], "little", signed=True) for i in (18, 22))
+        return abs(w), abs(h)
+    if head[:2] == b"\xff\xd8":                             # JPEG: the first SOFn segment
+        pos = 2
+        while pos + 9 <= len(head):
+            if head[pos] != 0xFF:
+                return None
+            marker = head[pos + 1]
+            if marker == 0xFF:                                # fill byte
+                pos += 1
+                continue
+            if 0xD0 <= marker <= 0xD9 or marker == 0x01:        # no length
+                pos += 2
+                continue
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                return int.from_bytes(head[pos + 7:pos + 9], "big"), int.from_bytes(head[pos + 5:pos + 7], "big")
+            pos += 2 + int.from_bytes(head[pos + 2:pos + 4], "big")
+        return None
+    if head[:4] in (b"II*\x00", b"MM\x00*"):
+        order = "little" if head[:2] == b"II" else "big"
+        num = lambda a, n: int.from_bytes(head[a:a + n], order)
+        ifd = num(4, 4)
+        if ifd + 2 > len(head):
+            return None
+        found = {}
+        for e in range(ifd + 2, min(ifd + 2 + 12 * num(ifd, 2), len(head) - 11), 12):
+            tag, kind = num(e, 2), num(e + 2, 2)
+            if tag in (256, 257):
+                found[tag] = num(e + 8, 2) if kind == 3 else num(e + 8, 4)
+        return (found[256], found[257]) if len(found) == 2 else None
+    return None
+
+
 def read_raster(path):
     """A PNG, BMP, JPEG or TIFF (decoded by cv2) as (colour float [H, W, C] 0..255, RGB order,
     C = 1 or 3; opacity float [H, W] 0..255, 255 opaque, None for an image without alpha)."""
     path = Path(path)
-    if path.suffix.lower() == ".png":
-        with open(path, "rb") as f:
-            sig = f.read(8)
-        if sig != b"\x89PNG\r\n\x1a\n":
-            raise FloorError(f"{path}: not a PNG file: signature {sig!r}; "
-                             f"expected b'\\x89PNG\\r\\n\\x1a\\n'")
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if path.suffix.lower() == ".png" and head[:8] != b"\x89PNG\r\n\x1a\n":
+        raise FloorError(f"{path}: not a PNG file: signature {head[:8]!r}; "
+                         f"expected b'\\x89PNG\\r\\n\\x1a\\n'")
+    size = raster_size(head)
+    if size is None:
+        raise FloorError(f"{path}: corrupt or truncated {path.suffix.lstrip('.').upper()} image: no "
+                         "readable header with its width and height")
+    _check_size(path, *size, path.suffix.lstrip(".").upper())
     # cv2 returns None for any decode error, truncated data or (libpng) a missing IEND chunk,
     # never a partial image (checked by tests/test_maps.py).
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        raise FloorError(f"{path}: OpenCV could not decode the image ({cut(' '.join(str(e).split()), 160)})") from None
     if img is None:
         raise FloorError(f"{path}: corrupt or truncated {path.suffix.lstrip('.').upper()} image "
                          "(cv2 could not decode it)")
+    if img.shape[0] * (img.shape[1] if img.ndim > 1 else 1) > MAX_PIXELS:   # a header we misread
+        raise FloorError(f"{path}: {img.shape[1]} x {img.shape[0]} pixels, more than this loader's "
+                         f"limit of {MAX_PIXELS:,} pixels (envs.maps.MAX_PIXELS)")
     if img.dtype not in (np.uint8, np.uint16):
         raise FloorError(f"{path}: {img.dtype} pixels; expected 8- or 16-bit integer samples")
     img = img.astype(np.float64) * (255.0 / np.iinfo(img.dtype).max)
@@ -186,10 +254,16 @@ def floor_from_labels(labels, source_resolution, start=None, *, M, resolution=CE
     ``start``: None (sampled) or a source pixel (row from the image top, col).
     """
     h, w = labels.shape
+    if not max(h, w) * source_resolution / resolution <= MAX_CELLS:   # (before any huge number)
+        raise FloorError(f"{source}: {h} x {w} pixels at {source_resolution:g} m are more than "
+                         f"{MAX_CELLS} cells a side at {resolution} m, this loader's limit (envs.maps.MAX_CELLS)")
     shape = resampled_shape(labels.shape, source_resolution, resolution)
-    if max(shape) > M:   # fail before resampling; make_floor raises its "needs M >= ..." message
-        make_floor(np.zeros(shape, bool), np.zeros(shape, bool), M=M, resolution=resolution,
-                   source=source)
+    if max(shape) > min(M, MAX_CELLS):   # fail before resampling or allocating anything
+        need = int(np.ceil(max(shape) / 8) * 8)
+        raise FloorError(f"{source}: map is {shape[0]} x {shape[1]} cells at {resolution} m ({h} x {w} "
+                         f"pixels at {source_resolution:g} m), larger than the global map M={M}; "
+                         + (f"it needs M >= {need}" if need <= MAX_CELLS else
+                            f"this loader's limit is {MAX_CELLS} cells a side (envs.maps.MAX_CELLS)"))
     cell = None
     if start is not None:
         row, col = start
@@ -208,7 +282,7 @@ def floor_from_labels(labels, source_resolution, start=None, *, M, resolution=CE
 def _number(doc, key, path):
     v = doc[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise FloorError(f"{path}: field '{key}' is {v!r}; expected a finite number")
+        raise FloorError(f"{path}: field '{key}' is {short(v)}; expected a finite number")
     return float(v)
 
 
@@ -217,9 +291,13 @@ def read_ros_yaml(yaml_path):
     path = Path(yaml_path)
     if not path.is_file():
         raise FloorError(f"{path}: map YAML file not found")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as e:
+    with open(path, "rb") as f:
+        text = f.read(MAX_YAML_BYTES + 1)
+    if len(text) > MAX_YAML_BYTES:
+        raise FloorError(f"{path}: larger than {MAX_YAML_BYTES:,} bytes; expected a map_server YAML file")
+    try:   # floats as ROS 2 reads them (5e-2 is 0.05); no aliases
+        doc = safe_yaml.load(text)
+    except ValueError as e:
         raise FloorError(f"{path}: invalid YAML: {e}") from None
     if not isinstance(doc, dict):
         raise FloorError(f"{path}: expected a YAML mapping with keys {', '.join(ROS_REQUIRED)}; "
@@ -229,21 +307,21 @@ def read_ros_yaml(yaml_path):
             raise FloorError(f"{path}: missing required key '{key}' (map_server needs "
                              f"{', '.join(ROS_REQUIRED)})")
     image = doc["image"]
-    if not isinstance(image, str) or not image:
-        raise FloorError(f"{path}: field 'image' is {image!r}; expected a file path")
+    if not isinstance(image, str) or not image or len(image) > 4096 or "\0" in image:
+        raise FloorError(f"{path}: field 'image' is {short(image)}; expected a file path")
     resolution = _number(doc, "resolution", path)
-    if resolution <= 0:
+    if not 1e-6 <= resolution <= 1e6:
         raise FloorError(f"{path}: field 'resolution' is {resolution}; "
-                         f"expected metres per pixel > 0")
+                         f"expected metres per pixel > 0 (and within 1e-6..1e6)")
     origin = doc["origin"]
     if (not isinstance(origin, (list, tuple)) or len(origin) != 3
             or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
                    for v in origin)):
-        raise FloorError(f"{path}: field 'origin' is {origin!r}; expected [x, y, yaw], "
+        raise FloorError(f"{path}: field 'origin' is {short(origin)}; expected [x, y, yaw], "
                          f"3 finite numbers")
     negate = doc["negate"]
     if negate not in (0, 1) or not isinstance(negate, (int, bool)):
-        raise FloorError(f"{path}: field 'negate' is {negate!r}; expected 0 or 1")
+        raise FloorError(f"{path}: field 'negate' is {short(negate)}; expected 0 or 1")
     occ, free = _number(doc, "occupied_thresh", path), _number(doc, "free_thresh", path)
     if not 0.0 <= free < occ <= 1.0:
         raise FloorError(f"{path}: thresholds free_thresh={free}, occupied_thresh={occ}; "
@@ -251,7 +329,7 @@ def read_ros_yaml(yaml_path):
     given = doc.get("mode", "trinary")
     mode = given.lower() if isinstance(given, str) else given     # Nav2 reads it case-insensitively
     if mode not in ROS_MODES:
-        raise FloorError(f"{path}: field 'mode' is {given!r}; "
+        raise FloorError(f"{path}: field 'mode' is {short(given)}; "
                          f"expected one of {', '.join(ROS_MODES)} (any case)")
     image = Path(image) if Path(image).is_absolute() else path.parent / image
     return dict(image=image, resolution=resolution, origin=tuple(float(v) for v in origin),
@@ -345,7 +423,7 @@ def load_dungeon_png(png_path, *, M=480, source_resolution=0.025, resolution=CEL
     labels, marker = dungeon_labels(colour, transparent, str(path))
     if isinstance(start, str):
         if start != "marker":
-            raise FloorError(f"{path}: start={start!r}; expected 'marker', None or (row, col)")
+            raise FloorError(f"{path}: start={short(start)}; expected 'marker', None or (row, col)")
         blobs, n = ndimage.label(marker, structure=np.ones((3, 3), bool))
         if n == 0:
             raise FloorError(f"{path}: no start marker (yellow RGB {MARKER_RGB}) in the image; "
@@ -370,12 +448,16 @@ def load_map(path, **kw):
 
 
 def map_files(folder):
-    """The map files of a folder sorted by name: YAMLs and the PNGs that no YAML there uses."""
+    """The map files of a folder sorted by name: YAMLs and the PNGs that no YAML there uses; then
+    the map YAMLs of its subfolders, sorted by path (a folder of map folders, ``NAME/map.yaml`` +
+    ``map.pgm`` each, as ROS users keep them)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FloorError(f"{folder}: map folder not found")
     files = sorted(p for p in folder.iterdir()
                    if p.is_file() and p.suffix.lower() in MAP_EXTENSIONS)
+    files += sorted(p for d in folder.iterdir() if d.is_dir() for p in d.iterdir()
+                    if p.is_file() and p.suffix.lower() in (".yaml", ".yml"))
     used = set()
     for p in files:
         if p.suffix.lower() != ".png":
@@ -386,11 +468,94 @@ def map_files(folder):
     files = [p for p in files if p.resolve() not in used]
     if not files:
         raise FloorError(f"{folder}: no map files in the folder; expected files ending in "
-                         f"{', '.join(MAP_EXTENSIONS)}")
+                         f"{', '.join(MAP_EXTENSIONS)}, or subfolders with a map YAML (NAME/map.yaml)")
     return files
 
 
 def load_map_folder(folder, *, limit=None, **kw):
-    """(floors, names) of the first ``limit`` maps of a folder, sorted by file name."""
+    """(floors, names) of the first ``limit`` maps of a folder (``map_files``); a name is the path
+    in the folder ("a.png", "office/map.yaml")."""
     files = map_files(folder)[:limit]
-    return [load_map(p, **kw) for p in files], [p.name for p in files]
+    return [load_map(p, **kw) for p in files], [p.relative_to(folder).as_posix() for p in files]
+
+
+def map_cells(path, resolution=CELL_SIZE, dungeon_resolution=0.025):
+    """(rows, cols) of a map file's grid at ``resolution`` (what its Floor needs M to hold)."""
+    path = Path(path)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        meta = read_ros_yaml(path)
+        if not meta["image"].is_file():
+            raise FloorError(f"{path}: image file {meta['image']} (field 'image') not found")
+        try:
+            shape = read_image(meta["image"])[0].shape[:2]
+        except FloorError as e:
+            raise FloorError(f"{path}: image {e}") from None
+        return resampled_shape(shape, meta["resolution"], resolution)
+    return resampled_shape(read_raster(path)[0].shape[:2], dungeon_resolution, resolution)
+
+
+def fit_M(files, multiple, min_M=0, resolution=CELL_SIZE):
+    """(M, (rows, cols) of the largest map): the smallest multiple of ``multiple`` (the local map
+    L) that holds every map of ``files`` and ``min_M`` (e.g. the checkpoints' training M)."""
+    shapes = [map_cells(p, resolution) for p in files]
+    big = max(shapes, key=max, default=(0, 0))
+    need = max([min_M, *big])
+    return -(-need // multiple) * multiple, big
+
+
+# ----------------------------------------------------------------------------- map_server out
+
+SAVE_PIXELS = {OCC: 0, FREE: 254, UNKNOWN: 205}    # as Nav2's and ROS 1's map_saver write trinary maps
+# free_thresh 0.196 (ROS 1 map_saver's), not Nav2 map_saver's 0.25: Nav2's loadMapFromFile reads a pixel
+# as free when (255 - v) / 255 < free_thresh, and unknown's 205 gives 0.196 < 0.25, so with 0.25 the
+# unknown space would read back as free (slam_toolbox issue #587); with 0.196 it stays unknown.
+SAVE_THRESHOLDS = {"occupied_thresh": 0.65, "free_thresh": 0.196}
+
+
+def belief_labels(belief):
+    """FREE/OCC/UNKNOWN of a belief map (envs.sensor flags): obstacle, else explored, else unknown."""
+    from envs.sensor import EXPLORED, OBSTACLE
+    b = np.asarray(belief)
+    return np.where((b & OBSTACLE) > 0, OCC, np.where((b & EXPLORED) > 0, FREE, UNKNOWN)).astype(np.uint8)
+
+
+def save_ros_map(yaml_path, labels, resolution, origin=(0.0, 0.0, 0.0)):
+    """Write FREE/OCC/UNKNOWN ``labels`` [rows, cols] (rows growing with world y, row 0 the lowest)
+    as a ROS map_server map: ``yaml_path`` and beside it a binary PGM (P5, 8 bit) of the same stem,
+    trinary (occupied 0, free 254, unknown 205: ``SAVE_PIXELS``), image row 0 the top (highest y);
+    ``origin`` (x, y, yaw) the world pose of the lower-left pixel's corner. Both files are written
+    atomically (a temporary file, then renamed). Returns the YAML's path."""
+    import os
+    import tempfile
+    labels = np.asarray(labels)
+    if labels.ndim != 2 or labels.size == 0 or not np.isin(labels, (FREE, OCC, UNKNOWN)).all():
+        raise FloorError(f"{yaml_path}: labels {labels.dtype}{list(labels.shape)}; expected a non-empty 2D "
+                         f"array of FREE ({FREE}), OCC ({OCC}) and UNKNOWN ({UNKNOWN})")
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise FloorError(f"{yaml_path}: resolution {resolution}; expected metres per pixel > 0")
+    yaml_path = Path(yaml_path)
+    pgm_path = yaml_path.with_suffix(".pgm")
+    lut = np.zeros(3, np.uint8)
+    for k, v in SAVE_PIXELS.items():
+        lut[k] = v
+    h, w = labels.shape
+    pgm = f"P5\n# lite-jax envs.maps.save_ros_map {resolution:.3f} m/pix\n{w} {h}\n255\n".encode() + \
+        lut[labels[::-1]].tobytes()
+    x, y, yaw = (float(v) for v in origin)
+    text = (f"image: {pgm_path.name}\nmode: trinary\nresolution: {float(resolution)!r}\n"
+            f"origin: [{x!r}, {y!r}, {yaw!r}]\nnegate: 0\n"
+            f"occupied_thresh: {SAVE_THRESHOLDS['occupied_thresh']}\nfree_thresh: {SAVE_THRESHOLDS['free_thresh']}\n")
+    yaml_path.parent.mkdir(parents=True, exist_ok=True)
+    for path, data in ((pgm_path, pgm), (yaml_path, text.encode())):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    return yaml_path

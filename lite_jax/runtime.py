@@ -21,11 +21,13 @@ z-depth (metres, or integers times ``depth_scale``: 0.001 for a 16-bit PNG in mm
 the first pose unless ``origin`` (world (x, y) of cell (0, 0)) is given.
 
 Robustness: a frame never raises. NaN, zero or missing depth maps nothing (the pixels have no
-reading); a non-finite pose or bad intrinsics skip the frame; missing frames (``frame_index``
+reading); +inf is no return within the range (free space up to it) except lone +inf pixels amid
+near readings and -inf, which are implausible and read as NaN; a non-finite pose or bad intrinsics skip the frame; missing frames (``frame_index``
 jumps) count as time passed; a pose jump is reported; a failing stair detector means no stairs this
 frame. ``Decision.events`` says what happened.
 
   python -m lite_jax.runtime replay RECORDING OUT [--bundle B | --explorer NAME] [--stairs S]
+  python -m lite_jax.runtime replay BAG OUT --world-frame map --base-frame base_link   # ROS 1 / 2 bags
   python -m lite_jax.runtime record OUT.npz [--explorer NAME] [--frames N]   # a simulator episode
 """
 import argparse
@@ -42,9 +44,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.building import LABEL_STAIR
-from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG
+from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG, hfov_intrinsics
 from envs.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from envs.pytree import replace
+from envs.safe_yaml import cut, short
 from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
 from lite_jax.explorers import BASELINES
@@ -78,8 +81,35 @@ def as_intrinsics(k):
     if a.shape == (3, 3):
         a = np.array([a[0, 0], a[1, 1], a[0, 2], a[1, 2]])
     if a.shape != (4,) or not np.all(np.isfinite(a)) or a[0] <= 0 or a[1] <= 0:
-        raise ValueError(f"intrinsics: expected (fx, fy, cx, cy) with fx, fy > 0 or a 3 x 3 K, got {k!r}")
+        raise ValueError(f"intrinsics: expected (fx, fy, cx, cy) with fx, fy > 0 or a 3 x 3 K, got {short(k)}")
     return a
+
+
+def upper_triangular(k):
+    """Whether ``k`` (anything) is a 3 x 3 K of the pinhole form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
+    try:
+        a = np.asarray(k, np.float64)
+    except (TypeError, ValueError):
+        return False
+    return a.shape == (3, 3) and a[1, 0] == 0 and a[2, 0] == 0 and a[2, 1] == 0 and a[2, 2] == 1
+
+
+# Implausible data: reported as an event the first time in an exploration, counted every time
+# (Explorer.implausible, summary.json's "implausible")
+DEPTH_MM_M = 50.0    # a median valid depth above this (m) is millimetres read as metres
+MAX_RAY_RANGES = 4   # intrinsics whose longest ray is beyond this many depth ranges are too wide
+
+
+INF_FRACTION = 0.005   # isolated +inf pixels (of all) from which a frame's +inf are implausible
+
+
+def _implausible_infinities(d, range_m):
+    """-inf pixels, and +inf pixels whose four neighbours are all readings nearer than ``range_m``
+    (+inf is "no return within range", REP 117, as the simulator writes it: it borders far space,
+    never a lone pixel in a wall). The image's border counts as a near reading."""
+    near = np.pad(np.isfinite(d) & (d > 0) & (d < range_m), 1, constant_values=True)
+    lone = near[:-2, 1:-1] & near[2:, 1:-1] & near[1:-1, :-2] & near[1:-1, 2:]
+    return np.isneginf(d) | (np.isposinf(d) & lone)
 
 
 class Explorer:
@@ -180,6 +210,7 @@ class Explorer:
         self.origin = self.origin0 if origin is None else np.asarray(origin, np.float32)
         self.state, self.last, self.pose, self.shape, self.good_k = None, None, None, None, None
         self.frame, self.applied, self.index, self.decisions = 0, 0, None, 0
+        self.implausible = {}   # {kind: frames}: depth_in_mm, infinite_depth, k_not_upper_triangular, ...
 
     def step(self, depth, intrinsics, pose, rgb=None, labels=None, frame_index=None):
         """One camera frame -> Decision. Never raises: what went wrong is in ``events``."""
@@ -202,6 +233,7 @@ class Explorer:
             jump = float(np.linalg.norm(pose[:3] - self.pose[:3]))
             if jump > self.jump_m:
                 events.append(f"pose jumped {jump:.2f} m since the last frame")
+                self.implausible["pose_jump"] = self.implausible.get("pose_jump", 0) + 1
         self.pose = pose
         depth, labels, intrinsics = self._frame_inputs(depth, intrinsics, labels, rgb, pose, events)
         if self.state is None:
@@ -240,6 +272,19 @@ class Explorer:
     def _frame_inputs(self, depth, intrinsics, labels, rgb, pose, events):
         """(depth float32 [H, W] m, NaN where no reading; stair labels int32 [H, W]; intrinsics)."""
         try:
+            square = np.shape(intrinsics) == (3, 3)
+        except ValueError:
+            square = False
+        if square and not upper_triangular(intrinsics):
+            if upper_triangular(np.transpose(np.asarray(intrinsics, np.float64))):
+                intrinsics = np.transpose(np.asarray(intrinsics, np.float64))
+                self._implausible("k_not_upper_triangular", "K is not upper triangular: read as its transpose "
+                                  "(K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])", events)
+            else:
+                self._implausible("k_not_upper_triangular", "K is not upper triangular, nor its transpose: "
+                                  "mapped nothing (K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])", events)
+                intrinsics = None
+        try:
             k = as_intrinsics(intrinsics)
         except ValueError as e:
             events.append(f"{e}: mapped nothing this frame")
@@ -251,18 +296,42 @@ class Explorer:
         else:
             d = d.astype(np.float32) * np.float32(self.depth_scale) if d.dtype.kind in "ui" \
                 else d.astype(np.float32)
+            bad = _implausible_infinities(d, self.mfw.config.range_m)
+            if bad.sum() >= max(1, INF_FRACTION * d.size) or np.isneginf(d).any():
+                self._implausible("infinite_depth", f"depth has {int(bad.sum())} infinite pixels amid near "
+                                  "readings (or -inf): read as no reading (NaN); +inf means no return within "
+                                  "range only where the scene is far", events)
+                d = np.where(bad, np.float32(np.nan), d)
+            valid = d[np.isfinite(d) & (d > 0)]   # (+inf: far; not in the median)
             if not np.any(d > 0):
                 events.append("no valid depth pixel (all 0 or NaN): mapped nothing this frame")
+            elif valid.size and float(np.median(valid)) > DEPTH_MM_M:
+                self._implausible("depth_in_mm", f"median depth {float(np.median(valid)):.0f} m: millimetres read "
+                                  f"as metres? (give depth_scale, 0.001 for mm; this one is {self.depth_scale})", events)
         if self.shape is not None and d.shape != self.shape and depth is not None:
             events.append(f"depth image size changed {self.shape} -> {d.shape}")
         self.shape = d.shape
+        if k is not None:   # a z-depth camera sees less than a half-plane: a longer ray is a wrong K
+            far = free_ray_length(d.shape, k, self.mfw.config.range_m, self.mfw.camera_pitch_deg)
+            if far > MAX_RAY_RANGES * self.mfw.config.range_m:
+                self._implausible("intrinsics_too_wide", f"intrinsics fx={k[0]:g}, fy={k[1]:g} for a "
+                                  f"{d.shape[1]} x {d.shape[0]} image reach {far:g} m at the depth range "
+                                  f"{self.mfw.config.range_m} m: mapped nothing", events)
+                k = None
         if k is None:   # nothing mapped; the last good intrinsics keep the compiled frame program
             d = np.full(d.shape, np.nan, np.float32)
             k = self.good_k[0] if self.good_k is not None and self.good_k[1] == d.shape else \
-                np.array([1.0, 1.0, (d.shape[1] - 1) / 2, (d.shape[0] - 1) / 2])
+                np.asarray(hfov_intrinsics(*d.shape), np.float64)
         else:
             self.good_k = (k, d.shape)
         return d, self._stair_labels(d, k, labels, rgb, pose, events), k
+
+    def _implausible(self, kind, text, events):
+        """Count ``kind`` in this frame; its event only the first time in this exploration."""
+        n = self.implausible.get(kind, 0)
+        self.implausible[kind] = n + 1
+        if n == 0:
+            events.append(f"{text} (said once; summary.json's implausible counts the frames)")
 
     def _stair_labels(self, depth, k, labels, rgb, pose, events):
         H, W = depth.shape
@@ -326,26 +395,71 @@ def load_recording(path):
     replays as a frame without depth. Returns (frames: list of dicts, meta: dict)."""
     if os.path.isdir(path):
         return _load_folder(path)
+    from lite_jax.checkpoint import open_npz
     try:
-        z = np.load(path, allow_pickle=False)
+        z = open_npz(path)
     except (OSError, ValueError) as e:
         raise RecordingError(f"{path}: not a recording (.npz or folder): {e}") from None
+    with z:
+        return _load_npz(z, path)
+
+
+MAX_RECORDING_BYTES = 1 << 32   # one array of a recording
+
+
+def _usable_intrinsics(k):
+    try:
+        as_intrinsics(k)
+        return True
+    except ValueError:
+        return False
+
+
+def _load_npz(z, path):
+    from lite_jax.checkpoint import npz_array
+
+    def arr(name, max_bytes=MAX_RECORDING_BYTES):
+        try:
+            a = npz_array(z, name, path, max_bytes=max_bytes)
+        except ValueError as e:
+            raise RecordingError(str(e)) from None
+        if a.dtype.kind not in "biuf":
+            raise RecordingError(f"{path}: {name}: {a.dtype} values; expected numbers")
+        return a
     need = [k for k in ("depth", "pose", "intrinsics") if k not in z.files]
     if need:
-        raise RecordingError(f"{path}: missing array(s) {', '.join(need)} (have {', '.join(z.files)})")
-    depth, pose = z["depth"], z["pose"]
+        raise RecordingError(f"{path}: missing array(s) {', '.join(need)} (have {cut(', '.join(z.files))})")
+    depth, pose, k = arr("depth"), arr("pose"), arr("intrinsics", 1 << 24)
     if depth.ndim != 3 or pose.shape != (len(depth), 4):
         raise RecordingError(f"{path}: depth must be [N, H, W] and pose [N, 4]; got {depth.shape}, {pose.shape}")
-    k = z["intrinsics"]
+    n = len(depth)
+    if n == 0 or depth[0].size == 0:
+        raise RecordingError(f"{path}: no frames (depth {depth.shape}): nothing to replay")
+    per_frame = k.shape in ((n, 4), (n, 3, 3))
+    if not per_frame and k.shape not in ((4,), (3, 3)):
+        raise RecordingError(f"{path}: intrinsics {list(k.shape)}; expected [4] or [3, 3] (fx, fy, cx, cy or K), "
+                             f"or one per frame: [{n}, 4] or [{n}, 3, 3]")
+    if not any(_usable_intrinsics(x) for x in (k if per_frame else k[None])):
+        raise RecordingError(f"{path}: no usable intrinsics in any frame: fx and fy must be finite and > 0 "
+                             f"(first: {short(k[0] if per_frame else k)})")
+    if not np.isfinite(pose).all(axis=1).any():
+        raise RecordingError(f"{path}: no usable pose: every frame's (x, y, z, yaw) has a NaN or inf")
+    opt = {}
+    for name in ("labels", "rgb", "frame_index"):
+        if name in z.files:
+            opt[name] = arr(name)
+            if len(opt[name]) != n or (name == "frame_index" and (opt[name].ndim != 1 or opt[name].dtype.kind not in "iu")):
+                raise RecordingError(f"{path}: {name}: {opt[name].dtype}{list(opt[name].shape)}; expected one per "
+                                     f"frame ({n}{', integers' if name == 'frame_index' else ''})")
     frames = []
-    for i in range(len(depth)):
-        f = {"depth": depth[i], "pose": pose[i], "intrinsics": k[i] if k.shape == (len(depth), 4) else k,
-             "frame_index": int(z["frame_index"][i]) if "frame_index" in z.files else i}
-        for opt in ("labels", "rgb"):
-            if opt in z.files:
-                f[opt] = z[opt][i]
+    for i in range(n):
+        f = {"depth": depth[i], "pose": pose[i], "intrinsics": k[i] if per_frame else k,
+             "frame_index": int(opt["frame_index"][i]) if "frame_index" in opt else i}
+        for name in ("labels", "rgb"):
+            if name in opt:
+                f[name] = opt[name][i]
         frames.append(f)
-    meta = {k: z[k].tolist() for k in META if k in z.files}
+    meta = {key: arr(key, 4096).tolist() for key in META if key in z.files}
     return frames, meta
 
 
@@ -360,7 +474,7 @@ def _load_folder(path):
     except FileNotFoundError:
         raise RecordingError(f"{spec_path}: not found (a recording folder needs intrinsics.json)") from None
     except (KeyError, ValueError, TypeError) as e:
-        raise RecordingError(f"{spec_path}: expected fx, fy, cx, cy (or K) as numbers ({e})") from None
+        raise RecordingError(f"{spec_path}: expected fx, fy, cx, cy (or K) as numbers ({cut(str(e))})") from None
     poses_path = os.path.join(path, "poses.csv")
     try:
         with open(poses_path, newline="") as f:
@@ -368,20 +482,19 @@ def _load_folder(path):
         poses = [(int(r["frame"]), [float(r[n]) for n in ("x", "y", "z", "yaw")]) for r in rows]
     except FileNotFoundError:
         raise RecordingError(f"{poses_path}: not found") from None
-    except (KeyError, ValueError, TypeError) as e:
-        raise RecordingError(f"{poses_path}: expected columns frame, x, y, z, yaw of numbers ({e})") from None
+    except (KeyError, ValueError, TypeError, csv.Error) as e:
+        raise RecordingError(f"{poses_path}: expected columns frame, x, y, z, yaw of numbers ({cut(str(e))})") from None
+    if not poses:
+        raise RecordingError(f"{poses_path}: no frames (no rows under the header frame, x, y, z, yaw): nothing to replay")
+    if not any(np.all(np.isfinite(p)) for _, p in poses):
+        raise RecordingError(f"{poses_path}: no usable pose: every row's x, y, z, yaw has a NaN or inf")
 
     def image(sub, i, flags):
         for name in (f"{i:06d}", str(i)):
             for ext in (".npy", ".png", ".jpg"):
                 p = os.path.join(path, sub, name + ext)
                 if os.path.exists(p):
-                    if ext == ".npy":
-                        return np.load(p, allow_pickle=False)
-                    img = cv2.imread(p, flags)
-                    if img is None:
-                        raise RecordingError(f"{p}: not a readable image")
-                    return img[..., ::-1].copy() if img.ndim == 3 else img
+                    return _read_frame_image(p, flags)
         return None
     frames = []
     for i, pose in poses:
@@ -391,6 +504,37 @@ def _load_folder(path):
         frames.append(f)
     meta = {n: spec[n] for n in META if n in spec}
     return frames, meta
+
+
+def _read_frame_image(p, flags):
+    """An image of a recording folder (.npy, or .png / .jpg by cv2), its size read from the header
+    before it is decoded; RecordingError naming the file."""
+    import cv2
+
+    from envs.maps import MAX_PIXELS, raster_size
+    try:
+        with open(p, "rb") as f:
+            if p.endswith(".npy"):
+                version = np.lib.format.read_magic(f)
+                if version not in ((1, 0), (2, 0)):
+                    raise ValueError(f".npy format version {version}")
+                shape, _, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)(f)
+                size = (int(np.prod(shape, dtype=np.float64)), 1)
+                if dtype.hasobject:
+                    raise ValueError("object arrays are not read")
+            else:
+                size = raster_size(f.read(1 << 16))
+        if size is None:
+            raise ValueError("no readable image header")
+        if size[0] * size[1] > MAX_PIXELS:
+            raise ValueError(f"{size[0]} x {size[1]} pixels, more than {MAX_PIXELS:,} (envs.maps.MAX_PIXELS)")
+        img = np.load(p, allow_pickle=False) if p.endswith(".npy") else cv2.imread(p, flags)
+    except (OSError, ValueError, EOFError, cv2.error) as e:
+        raise RecordingError(f"{p}: not a readable image ({cut(' '.join(str(e).split()))})") from None
+    if img is None:
+        raise RecordingError(f"{p}: not a readable image")
+    return img[..., ::-1].copy() if img.ndim == 3 else img
 
 
 def render_decision(d, pose_cell, scale=2):
@@ -408,16 +552,27 @@ def render_decision(d, pose_cell, scale=2):
     return img
 
 
-def replay(frames, explorer, out_dir, video=None, every=5):
+def replay(frames, explorer, out_dir, video=None, every=5, mcap=None, maps=None, world_frame="map"):
     """Drive ``explorer`` with recorded frames; write decisions.csv and summary.json (and a video
-    of the maps, every ``every``-th frame, to ``video``: .mp4 or .gif). Returns the decisions."""
+    of the maps, every ``every``-th frame, to ``video``: .mp4 or .gif; the decisions as MCAP to
+    ``mcap`` (``lite_jax.rosio.McapDecisions``, on the frames' ``stamp_ns`` clock, else frame_index x
+    100 ms; frame ``world_frame``); each floor's explored map in map_server format into the folder
+    ``maps`` (``save_maps``)). Returns the decisions."""
     from lite_jax.checkpoint import atomic_write
     os.makedirs(out_dir, exist_ok=True)
-    decisions, pictures = [], []
-    for f in frames:
+    decisions, pictures, writer = [], [], None
+    for i, f in enumerate(frames):
         d = explorer.step(f.get("depth"), f["intrinsics"], f["pose"], rgb=f.get("rgb"),
                           labels=f.get("labels"), frame_index=f.get("frame_index"))
         decisions.append(d)
+        if mcap and explorer.origin is not None:
+            from lite_jax.rosio import FRAME_PERIOD_NS, McapDecisions
+            if writer is None:
+                c = explorer.mfw.config
+                writer = McapDecisions(os.path.join(out_dir, mcap), origin=explorer.origin,
+                                       resolution=c.cell_size, frame_id=world_frame, map_every=c.frames_per_goal)
+            ns = f.get("stamp_ns", (f.get("frame_index") if f.get("frame_index") is not None else i) * FRAME_PERIOD_NS)
+            writer.add(d, f["pose"], int(ns), last=d.stop or i == len(frames) - 1)
         if video and (len(decisions) % every == 1 or d.stop):
             M, res = explorer.mfw.config.M, explorer.mfw.config.cell_size
             p = np.asarray(f["pose"], np.float64)
@@ -437,11 +592,33 @@ def replay(frames, explorer, out_dir, video=None, every=5):
                "final_state": decisions[-1].state if decisions else None,
                "floors": 1 + max([d.floor for d in decisions], default=-1),
                "frames_with_events": sum(bool(d.events) for d in decisions),
+               "implausible": dict(explorer.implausible),   # {kind: frames} (Explorer._implausible)
                "budget": explorer.max_frames, "floor_budget": explorer.mfw.fst.config.floor_budget}
+    if writer is not None:
+        summary["mcap"] = {"file": mcap, "messages": writer.close()}
+    if maps and explorer.state is not None:
+        summary["maps"] = save_maps(explorer, os.path.join(out_dir, maps))
     atomic_write(os.path.join(out_dir, "summary.json"), lambda fh: fh.write(json.dumps(summary, indent=2).encode()))
     if video and pictures:
         write_video(os.path.join(out_dir, video), pictures)
     return decisions
+
+
+def save_maps(explorer, folder):
+    """Each mapped floor's belief as a ROS map_server map (``envs.maps.save_ros_map``: trinary PGM
+    + YAML, origin the global map's cell (0, 0) in the world frame): ``floor<i>.yaml`` for the
+    topology's floor node i. Returns [{"yaml", "z"}] (the floor's height, which map_server has no
+    field for)."""
+    from envs.maps import belief_labels, save_ros_map
+    topo, c = explorer.state.topo, explorer.mfw.config
+    out = []
+    for i in np.nonzero(np.asarray(topo.seen))[0]:
+        path = os.path.join(folder, f"floor{i}.yaml")
+        save_ros_map(path, belief_labels(np.asarray(topo.belief[i])), c.cell_size,
+                     (float(explorer.origin[0]), float(explorer.origin[1]), 0.0))
+        out.append({"yaml": os.path.relpath(path, os.path.dirname(folder.rstrip(os.sep)) or "."),
+                    "z": float(topo.z[i])})
+    return out
 
 
 def write_video(path, pictures, fps=10):
@@ -484,8 +661,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     rp = sub.add_parser("replay", help="drive the runtime with a recorded sequence")
-    rp.add_argument("recording", help="an .npz or a folder (see load_recording)")
-    rp.add_argument("out", help="folder for decisions.csv, summary.json and the video")
+    rp.add_argument("recording", help="an .npz, a folder (see load_recording) or a ROS bag: a ROS 1 .bag, a "
+                    "rosbag2 folder or its .db3 / .mcap file (lite_jax.rosio; pip install -e \".[ros]\")")
+    rp.add_argument("out", help="folder for decisions.csv, summary.json, decisions.mcap, maps/ and the video")
     rp.add_argument("--bundle", help="a policy bundle (default: none, a baseline explorer)")
     rp.add_argument("--explorer", help=f"a baseline instead of the bundle's policy: {', '.join(BASELINES)}")
     rp.add_argument("--stairs", default="geometric", help="ground_truth, geometric, none or yolo:PATH.onnx")
@@ -494,6 +672,23 @@ def main(argv=None):
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--L", type=int, default=240, help="local map size without a bundle")
     rp.add_argument("--M", type=int, default=480, help="global map size without a bundle")
+    rp.add_argument("--mcap", default="decisions.mcap", help="the decisions as MCAP (Foxglove) in OUT; '' for "
+                    "none (default: %(default)s where rosbags and mcap are installed)")
+    rp.add_argument("--maps", default="maps", help="folder in OUT for each floor's map in map_server "
+                    "format (YAML + PGM, Nav2); '' for none")
+    bag = rp.add_argument_group("ROS bags (lite_jax.rosio)")
+    bag.add_argument("--depth-topic", help="sensor_msgs/Image 16UC1 (mm) / 32FC1 (m), or compressedDepth "
+                     "(default /camera/depth/image_raw, else the bag's one image topic named depth)")
+    bag.add_argument("--info-topic", help="sensor_msgs/CameraInfo (default: camera_info beside the depth topic)")
+    bag.add_argument("--rgb-topic", default="/camera/color/image_raw", help="optional colour for --stairs yolo:...")
+    bag.add_argument("--labels-topic", help="optional per-pixel class image (for --stairs ground_truth)")
+    bag.add_argument("--pose-source", default="tf", choices=["tf", "odom"],
+                     help="the pose from /tf (--world-frame -> --base-frame) or a nav_msgs/Odometry topic")
+    bag.add_argument("--world-frame", default="map")
+    bag.add_argument("--base-frame", default="base_link")
+    bag.add_argument("--odom-topic", default="/odom")
+    bag.add_argument("--period", type=float, help="seconds per runtime frame: one depth image per period "
+                     "(default: every image)")
     rc = sub.add_parser("record", help="record a simulator episode (depth camera) to replay")
     rc.add_argument("out", help="the .npz to write")
     rc.add_argument("--explorer", default="nearest_frontier", help=", ".join(BASELINES))
@@ -506,13 +701,31 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.cmd == "record":
         return _record(a)
+    from lite_jax import rosio
     try:
-        frames, meta = load_recording(a.recording)
+        if rosio.is_bag(a.recording):
+            frames, meta = rosio.read_bag(
+                a.recording, depth_topic=a.depth_topic, info_topic=a.info_topic, rgb_topic=a.rgb_topic,
+                labels_topic=a.labels_topic, pose_source=a.pose_source, world_frame=a.world_frame,
+                base_frame=a.base_frame, odom_topic=a.odom_topic, period_s=a.period)
+            print(f"{meta['source']}: {len(frames)} frames, camera {meta['camera_height']} m up, pitched down "
+                  f"{meta['camera_pitch_deg']} deg" + "".join(f"\n  {n}" for n in meta["notes"]))
+        else:
+            frames, meta = load_recording(a.recording)
         explorer = _explorer_from_args(a, meta)
-    except (RecordingError, ValueError, OSError) as e:
+    except (RecordingError, ValueError, OSError, ImportError) as e:
         sys.exit(f"lite_jax.runtime replay: {e}")
-    ds = replay(frames, explorer, a.out, video=a.video or None)
-    print(f"{len(ds)} frames -> {a.out}/decisions.csv; final state {ds[-1].state if ds else '-'}; "
+    mcap = a.mcap or None
+    if mcap and a.mcap == "decisions.mcap":      # the default: only where the [ros] extra is installed
+        try:
+            rosio._require("mcap"), rosio._require("rosbags")
+        except ImportError as e:
+            print(f"no {mcap}: {e}", file=sys.stderr)
+            mcap = None
+    ds = replay(frames, explorer, a.out, video=a.video or None, mcap=mcap, maps=a.maps or None,
+                world_frame=meta.get("world_frame", "map"))
+    print(f"{len(ds)} frames -> {a.out}/decisions.csv{f', {mcap}' if mcap else ''}"
+          f"{f', {a.maps}/' if a.maps else ''}; final state {ds[-1].state if ds else '-'}; "
           f"{sum(bool(d.events) for d in ds)} frames with events")
 
 

@@ -451,3 +451,64 @@ def test_dungeon_maps_first_20():
         mc, mr = ((marker - o[:2]) // 0.05).astype(int)
         assert dist <= 2 * 0.05 * math.sqrt(2) or not cells[mr, mc] & NAVIGABLE, (name, dist)
         assert 20 <= explorable_area_m2(floor) <= 400, name
+
+
+# ----------------------------------------------------------------------------- map_server out
+
+def nav2_load_map_from_file(yaml_path):
+    """Nav2 map_server's loadMapFromFile (nav2_map_server/src/map_io.cpp) for an 8-bit grey image,
+    in numpy: shade = mean of R, G, B / 255 (grey: R = G = B; no alpha), occ = 1 - shade (negate 0)
+    or shade; trinary: occupied_thresh < occ -> 100, occ < free_thresh -> 0, else -1; image row y
+    goes to data row (height - y - 1). Returns (data int8 [height, width], origin, resolution)."""
+    import yaml
+    doc = yaml.safe_load(Path(yaml_path).read_text())
+    img = cv2.imread(str(Path(yaml_path).parent / doc["image"]), cv2.IMREAD_GRAYSCALE)
+    shade = img.astype(np.float64) / 255.0
+    occ = shade if doc["negate"] else 1.0 - shade
+    assert doc["mode"] == "trinary"
+    cell = np.where(doc["occupied_thresh"] < occ, 100, np.where(occ < doc["free_thresh"], 0, -1))
+    return cell[::-1].astype(np.int8), doc["origin"], doc["resolution"]
+
+
+def test_saved_maps_read_back_to_the_same_cells(tmp_path):
+    from envs.maps import read_image, read_ros_yaml, ros_labels, save_ros_map
+    rng = np.random.default_rng(0)
+    labels = rng.choice(np.array([FREE, OCC, UNKNOWN], np.uint8), (37, 53), p=[0.6, 0.2, 0.2])
+    labels[5:30, 5:40] = FREE                                  # room to place a start
+    labels[4, 5:40] = OCC
+    path = save_ros_map(tmp_path / "floor.yaml", labels, 0.05, (-3.25, 1.5, 0.0))
+    data = path.with_suffix(".pgm").read_bytes()
+    assert data.startswith(b"P5\n") and set(data[-labels.size:]) == {0, 205, 254}
+    # the project's loader: the same labels (row 0 of the image is the top, the highest y)
+    meta = read_ros_yaml(path)
+    back = ros_labels(*read_image(meta["image"]), negate=meta["negate"], mode=meta["mode"],
+                      occupied_thresh=meta["occupied_thresh"], free_thresh=meta["free_thresh"])[::-1]
+    np.testing.assert_array_equal(back, labels)
+    assert meta["origin"] == (-3.25, 1.5, 0.0) and meta["resolution"] == 0.05 and meta["mode"] == "trinary"
+    floor = load_ros_map(path, M=64)                       # and as a Floor, centred in M x M
+    r0, c0 = (64 - 37) // 2, (64 - 53) // 2
+    cells = np.asarray(floor.cells)[r0:r0 + 37, c0:c0 + 53]
+    np.testing.assert_array_equal((cells & OCCUPIED) > 0, labels == OCC)
+    np.testing.assert_array_equal((cells & OUTSIDE) > 0, labels == UNKNOWN)
+    assert np.asarray(floor.origin)[:2] == pytest.approx((-3.25 - c0 * 0.05, 1.5 - r0 * 0.05), abs=1e-6)
+    # Nav2's map_server: 100 occupied, 0 free, -1 unknown, data row 0 the lowest y, same origin
+    grid, origin, res = nav2_load_map_from_file(path)
+    np.testing.assert_array_equal(grid, np.select([labels == OCC, labels == FREE], [100, 0], -1))
+    assert origin == [-3.25, 1.5, 0.0] and res == 0.05
+    # with Nav2 map_saver's free_thresh 0.25, its unknown grey 205 would read back as free
+    text = path.read_text().replace("free_thresh: 0.196", "free_thresh: 0.25")
+    (tmp_path / "nav2.yaml").write_text(text)
+    assert (nav2_load_map_from_file(tmp_path / "nav2.yaml")[0][labels == UNKNOWN] == 0).all()
+
+
+def test_a_folder_of_map_folders(tmp_path):
+    from envs.maps import fit_M, map_files, save_ros_map
+    for name, shape in (("office", (760, 600)), ("lab", (50, 70))):
+        save_ros_map(tmp_path / name / "map.yaml", np.full(shape, FREE, np.uint8), 0.05)
+    (tmp_path / "notes").mkdir()
+    files = map_files(tmp_path)
+    assert [p.relative_to(tmp_path).as_posix() for p in files] == ["lab/map.yaml", "office/map.yaml"]
+    assert fit_M(files, 240) == (960, (760, 600))            # 760 cells: not 768, a multiple of L
+    assert fit_M(files[:1], 240) == (240, (50, 70))
+    assert fit_M(files[:1], 240, min_M=480)[0] == 480          # the checkpoints' training M
+    assert fit_M(files, 240, resolution=0.1)[0] == 480          # 380 cells at 0.1 m
