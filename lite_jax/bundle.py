@@ -4,7 +4,8 @@
   OUT_DIR/bundle.json          format and version, the architecture (policy name, init kwargs),
                                observation and action conventions, world config, versions,
                                training progress, sha256 of every file
-  OUT_DIR/policy.onnx          optional (lite_jax.export)
+  OUT_DIR/policy.onnx          optional (lite_jax.export): the graph, reading its weights from
+                               weights.safetensors beside it (ONNX external data)
 
   policy, spec = load_bundle("OUT_DIR")
   head, log_std, value = policy(maps, orientation)       # one observation, as in training
@@ -26,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.safe_yaml import cut, short
 from envs.world import ORIENTATION_BINS, trained_world
 from lite_jax import checkpoint
 from lite_jax.nn import param_count
@@ -112,7 +114,7 @@ def read_safetensors(path):
     try:
         header = json.loads(raw[8:8 + n].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise bad(f"not UTF-8 JSON ({e})") from None
+        raise bad(f"not UTF-8 JSON ({cut(str(e))})") from None
     if not isinstance(header, dict):
         raise bad("expected a JSON object")
     metadata = header.pop("__metadata__", {})
@@ -122,19 +124,19 @@ def read_safetensors(path):
     arrays, spans = {}, []
     for name, e in header.items():
         if not (isinstance(e, dict) and set(e) == {"dtype", "shape", "data_offsets"}):
-            raise bad(f"{name}: expected {{dtype, shape, data_offsets}}, found {e!r}")
+            raise bad(f"{short(name)}: expected {{dtype, shape, data_offsets}}, found {short(e)}")
         dtype, shape, offsets = e["dtype"], e["shape"], e["data_offsets"]
         if dtype not in _DTYPES:
-            raise bad(f"{name}: dtype: expected one of {', '.join(_DTYPES)}, found {dtype!r}")
+            raise bad(f"{short(name)}: dtype: expected one of {', '.join(_DTYPES)}, found {short(dtype)}")
         if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape)):
-            raise bad(f"{name}: shape: expected a list of non-negative integers, found {shape!r}")
+            raise bad(f"{short(name)}: shape: expected a list of non-negative integers, found {short(shape)}")
         dt = np.dtype(_DTYPES[dtype]).newbyteorder("<")
         size = math.prod(shape) * dt.itemsize
         if not (isinstance(offsets, list) and len(offsets) == 2
                 and all(type(o) is int for o in offsets) and 0 <= offsets[0]
                 and offsets[1] == offsets[0] + size <= len(data)):
-            raise bad(f"{name}: data_offsets: expected [begin, begin + {size}] within "
-                      f"{len(data)} bytes, found {offsets!r}")
+            raise bad(f"{short(name)}: data_offsets: expected [begin, begin + {size}] within "
+                      f"{len(data)} bytes, found {short(offsets)}")
         begin, end = offsets
         arrays[name] = np.frombuffer(data[begin:end], dt).reshape(shape).astype(dt.newbyteorder("="))
         spans.append((begin, end))
@@ -149,6 +151,19 @@ def read_safetensors(path):
 
 
 # --- the bundle -------------------------------------------------------------------------------
+MAX_DIM = 4096   # L and every number of a bundle's init_kwargs (a policy's widths, depths)
+
+
+def _bounded(x, depth=0):
+    """A JSON value of init_kwargs: nested at most 4 deep, numbers at most MAX_DIM."""
+    if depth > 4:
+        return False
+    if isinstance(x, (list, dict)):
+        vals = x.values() if isinstance(x, dict) else x
+        return len(x) <= 64 and all(_bounded(v, depth + 1) for v in vals)
+    return not isinstance(x, (int, float)) or isinstance(x, bool) or abs(x) <= MAX_DIM
+
+
 def _sha256(path):
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -178,13 +193,13 @@ def _tuples(x):  # JSON lists back to the tuples an init takes (its static argum
 def _architecture(name, L, init_kwargs, where):
     """The policy's pytree of ShapeDtypeStructs (no weights computed)."""
     if name not in POLICIES:
-        raise BundleError(f"{where}: policy: expected one of {', '.join(POLICIES)}, found {name!r}")
+        raise BundleError(f"{where}: policy: expected one of {', '.join(POLICIES)}, found {short(name)}")
     try:
         return jax.eval_shape(lambda k: make_policy(name, k, L, **_tuples(init_kwargs)),
                               jax.random.key(0))
     except (TypeError, ValueError) as e:
-        raise BundleError(f"{where}: init_kwargs: {init_kwargs!r} do not build policy {name!r} "
-                          f"at L={L}: {e}") from None
+        raise BundleError(f"{where}: init_kwargs: {short(init_kwargs)} do not build policy {name!r} "
+                          f"at L={L}: {cut(str(e), 200)}") from None
 
 
 def _check_tensors(arrays, like, where, what):
@@ -192,7 +207,7 @@ def _check_tensors(arrays, like, where, what):
     missing, extra = sorted(set(want) - set(arrays)), sorted(set(arrays) - set(want))
     if missing or extra:
         raise BundleError(f"{where}: tensors do not match {what}: missing {missing[:5]}, "
-                          f"unexpected {extra[:5]}")
+                          f"unexpected {[cut(k) for k in extra[:5]]}")
     for k, ref in want.items():
         a = arrays[k]
         if a.shape != ref.shape or a.dtype != ref.dtype:
@@ -257,14 +272,25 @@ def save_bundle(policy, name, meta, out_dir, init_kwargs=None, onnx=None):
     onnx_path = os.path.join(out_dir, ONNX)
     if onnx is not None:
         checkpoint.atomic_write(onnx_path, lambda f: f.write(onnx))
-        spec["onnx"] = {"file": ONNX, "sha256": _sha256(onnx_path), "batch": "B, dynamic",
-                        "inputs": {"maps": f"uint8 [B, {N_CHANNELS}, L, L]", "orientation": "int32 [B]"},
-                        "outputs": {k: v.replace("[", "[B, ").replace(", ]", "]")
-                                    for k, v in spec["action"]["outputs"].items()}}
+        spec["onnx"] = onnx_spec(onnx_path, spec["action"])
     elif os.path.exists(onnx_path):
         os.remove(onnx_path)          # a stale graph of an earlier export
     text = json.dumps(spec, indent=2).encode()
     checkpoint.atomic_write(os.path.join(out_dir, BUNDLE_JSON), lambda f: f.write(text))
+    return spec
+
+
+def onnx_spec(onnx_path, action, external_weights=False):
+    """bundle.json's "onnx" section of the graph at ``onnx_path`` for the bundle's ``action``;
+    ``external_weights``: its weights are ONNX external data in the bundle's weights.safetensors
+    (lite_jax.export.external_weights), said in the section."""
+    spec = {"file": ONNX, "sha256": _sha256(onnx_path), "batch": "B, dynamic",
+            "inputs": {"maps": f"uint8 [B, {N_CHANNELS}, L, L]", "orientation": "int32 [B]"},
+            "outputs": {k: v.replace("[", "[B, ").replace(", ]", "]") for k, v in action["outputs"].items()}}
+    if external_weights:
+        spec["weights"] = (f"the graph only: its weights are ONNX external data in {WEIGHTS} beside it "
+                           f"(location {WEIGHTS}, byte offset and length in the file); keep the two "
+                           f"files together and load {ONNX} by its path")
     return spec
 
 
@@ -275,18 +301,18 @@ def load_bundle(path):
     d = path if os.path.isdir(path) else os.path.dirname(path) or "."
     spec_path = os.path.join(d, BUNDLE_JSON)
     try:
-        with open(spec_path) as f:
-            spec = json.load(f)
+        with open(spec_path, "rb") as f:
+            spec = json.loads(f.read(MAX_HEADER))
     except FileNotFoundError:
         raise BundleError(f"{spec_path}: not found (a bundle is a directory written by "
                           "python -m lite_jax.export)") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BundleError(f"{spec_path}: not JSON ({e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise BundleError(f"{spec_path}: not JSON ({cut(str(e))})") from None
 
     def field(key, ok, expected):
         v = spec.get(key) if isinstance(spec, dict) else None
         if not ok(v):
-            raise BundleError(f"{spec_path}: {key}: expected {expected}, found {v!r}")
+            raise BundleError(f"{spec_path}: {key}: expected {expected}, found {short(v)}")
         return v
     field("format", lambda v: v == FORMAT, repr(FORMAT))
     version = field("format_version", lambda v: type(v) is int and v >= 1, "a positive integer")
@@ -294,9 +320,13 @@ def load_bundle(path):
         raise BundleError(f"{spec_path}: format_version: {version} is newer than this lite-jax "
                           f"reads (<= {FORMAT_VERSION}); upgrade lite-jax")
     name = field("policy", lambda v: isinstance(v, str), "a policy name")
-    init_kwargs = field("init_kwargs", lambda v: isinstance(v, dict), "an object")
+    init_kwargs = field("init_kwargs", lambda v: isinstance(v, dict) and _bounded(v),
+                        f"an object (of numbers at most {MAX_DIM}, strings, lists)")
     L = field("observation", lambda v: isinstance(v, dict) and type(v.get("L")) is int
-              and v["L"] > 0, "an object with a positive integer L")["L"]
+              and 0 < v["L"] <= MAX_DIM, f"an object with an integer L in 1..{MAX_DIM}")["L"]
+    field("world", lambda v: isinstance(v, dict) and all(isinstance(k, str) for k in v),
+          "an object (the WorldConfig it was trained in)")
+    field("training", lambda v: v is None or isinstance(v, dict), "an object")
     field("weights", lambda v: isinstance(v, dict) and isinstance(v.get("sha256"), str),
           "an object with sha256")
     for key, file in (("weights", WEIGHTS), ("onnx", ONNX)):
@@ -308,6 +338,10 @@ def load_bundle(path):
     weights = os.path.join(d, WEIGHTS)
     arrays, _ = read_safetensors(weights)
     _check_tensors(arrays, like, weights, f"policy {name!r} at L={L}")
+    bad = checkpoint.first_nonfinite(arrays)
+    if bad is not None:
+        raise BundleError(f"{weights}: tensor {bad[2:-2]}: non-finite values (NaN or inf); a policy's weights "
+                          "must be finite (the training diverged, or the file was changed with its checksum)")
     leaves = [jnp.asarray(arrays[k]) for k in _flat(like)]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), spec
 
@@ -351,16 +385,39 @@ def load_any(path):
         path = os.path.join(path, "policy.npz")   # a run directory of train.py
     if os.path.isdir(path) or path.endswith(BUNDLE_JSON):
         policy, spec = load_bundle(path)
-        preset = spec.get("training", {}).get("preset") or "hm3d"
-        return spec["policy"], policy, trained_world(spec["world"]), preset, goal_rules(spec, path)
+        preset = (spec.get("training") or {}).get("preset") or "hm3d"
+        if not isinstance(preset, str):
+            raise BundleError(f"{path}: training.preset: expected a preset name, found {short(preset)}")
+        return spec["policy"], policy, _world(spec["world"], f"{path}: world"), preset, goal_rules(spec, path)
     meta = checkpoint.load_meta(path)
     if not meta:
         raise ValueError(f"{path}.json: missing; train.py writes this metadata (policy, config) "
                          f"beside every checkpoint: copy it with the .npz")
     name = meta.get("policy")
-    if name not in POLICIES:
-        raise ValueError(f"{path}.json: unknown policy {name!r}; valid: {', '.join(POLICIES)}")
+    if not isinstance(name, str) or name not in POLICIES:
+        raise ValueError(f"{path}.json: unknown policy {short(name)}; valid: {', '.join(POLICIES)}")
+    config = meta.get("config")
+    if not (isinstance(config, dict) and all(isinstance(config.get(s), dict) for s in ("world", "ppo", "train"))
+            and type(config["world"].get("L")) is int and 0 < config["world"]["L"] <= MAX_DIM
+            and isinstance(config["train"].get("preset"), str)):
+        raise ValueError(f"{path}.json: config: expected train.py's {{world, ppo, train}} sections with "
+                         f"world.L an integer in 1..{MAX_DIM} and train.preset; found {short(config)}")
     world = meta["config"]["world"]
     policy, _ = checkpoint.load(path, make_policy(name, jax.random.PRNGKey(0), int(world["L"])))
-    rule = trained_rule(meta["config"])
-    return name, policy, trained_world(world), meta["config"]["train"]["preset"], dict.fromkeys(SETTINGS, rule)
+    try:
+        rule = trained_rule(meta["config"])
+    except (TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"{path}.json: config.ppo: {cut(str(e))}") from None
+    return name, policy, _world(world, f"{path}.json: config.world"), meta["config"]["train"]["preset"], \
+        dict.fromkeys(SETTINGS, rule)
+
+
+def _world(fields, where):
+    """``trained_world(fields)``, checked to make a WorldConfig (BundleError naming ``where``)."""
+    from envs.world import WorldConfig
+    try:
+        world = trained_world(fields)
+        WorldConfig(**world)
+    except (TypeError, ValueError) as e:
+        raise BundleError(f"{where}: {cut(str(e), 200)}") from None
+    return world

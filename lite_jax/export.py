@@ -1,16 +1,24 @@
 """Export a trained policy for deployment: a bundle (lite_jax.bundle) and an ONNX graph.
 
   python -m lite_jax.export RUN_DIR_OR_policy.npz OUT_DIR [--no-onnx]
+  python -m lite_jax.export BUNDLE_DIR          # (re)write a bundle's policy.onnx from its weights
 
 The ONNX graph (opset 18) is converted from the policy's jaxpr primitive by primitive (jax2onnx
 pulls in flax), so any policy of lite_jax.policies.POLICIES converts; a primitive without a rule
 is an error naming it. Inputs: maps uint8 [B, 8, L, L], orientation int32 [B]; outputs: mean
 [B, 2] (lite2d_mixture: logits [B, P^2]), log_std [B, 2], value [B]; B is dynamic; the weights
-are initializers named by their tree paths, as in weights.safetensors. onnx and onnxruntime are
-optional (pip install -e ".[export]"); with onnxruntime the graph is checked against JAX before it
-is written.
+are initializers named by their tree paths, as in weights.safetensors.
+
+A bundle's policy.onnx holds the graph only: its weight initializers are ONNX external data
+(data_location EXTERNAL, location "weights.safetensors", offset and length of the tensor's bytes in
+that file), so it reads its weights from the bundle's weights.safetensors beside it and is not a
+second copy of them (small constants stay inline). Keep the two files together: load it by path,
+onnxruntime.InferenceSession("BUNDLE/policy.onnx") (from bytes, onnxruntime cannot find the
+weights). onnx and onnxruntime are optional (pip install -e ".[export]"); with onnxruntime the
+file is checked against JAX as written, loaded by its path.
 """
 import argparse
+import json
 import os
 import string
 import sys
@@ -378,17 +386,77 @@ def to_onnx(policy, L, name="policy"):
     return model
 
 
-def onnx_max_abs_diff(policy, L, model_bytes, batch=3, seed=0):
-    """max |ONNX - JAX| over the head, log_std and value on random observations (onnxruntime, CPU)."""
+def external_weights(model, weights_path, location=WEIGHTS):
+    """Point every initializer of ``model`` (an onnx.ModelProto, changed in place) whose dtype, shape
+    and bytes equal a tensor of the safetensors file ``weights_path`` at that tensor's bytes there:
+    ONNX external data at ``location`` (relative to the .onnx file's directory), offset and length
+    in bytes from the start of the file. The other initializers stay inline. Returns how many
+    initializers were pointed and how many bytes they hold."""
+    import onnx
+    from lite_jax.bundle import _DTYPES
+    with open(weights_path, "rb") as f:
+        raw = f.read()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    header.pop("__metadata__", None)
+    spans = {}     # (dtype, shape, bytes) -> (offset in the file, length)
+    for e in header.values():
+        begin, end = e["data_offsets"]
+        dtype = np.dtype(_DTYPES[e["dtype"]])
+        spans.setdefault((dtype, tuple(e["shape"]), raw[8 + n + begin:8 + n + end]),
+                         (8 + n + begin, end - begin))
+    count = size = 0
+    for t in model.graph.initializer:
+        a = onnx.numpy_helper.to_array(t)
+        key = (a.dtype, a.shape, np.ascontiguousarray(a, a.dtype.newbyteorder("<")).tobytes())
+        if key not in spans or not a.nbytes:
+            continue
+        offset, length = spans[key]
+        for field in ("raw_data", "float_data", "int32_data", "int64_data", "double_data", "uint64_data"):
+            t.ClearField(field)
+        t.data_location = onnx.TensorProto.EXTERNAL
+        del t.external_data[:]
+        for k, v in (("location", location), ("offset", offset), ("length", length)):
+            entry = t.external_data.add()
+            entry.key, entry.value = k, str(v)
+        count, size = count + 1, size + length
+    return count, size
+
+
+def write_onnx(model, bundle_dir):
+    """Write ``model`` (its weights in the bundle's weights.safetensors: external_weights) as the
+    bundle's policy.onnx; returns its path."""
+    external_weights(model, os.path.join(bundle_dir, WEIGHTS))
+    path = os.path.join(bundle_dir, ONNX)
+    data = model.SerializeToString()
+    checkpoint.atomic_write(path, lambda f: f.write(data))
+    return path
+
+
+@jax.jit
+def _batched(policy, maps, orientation):   # the weights an argument: one compile per architecture
+    return jax.vmap(policy)(maps, orientation)
+
+
+def onnx_max_abs_diff(policy, L, model, batch=3, seed=0, observations=None):
+    """max |ONNX - JAX| over the head, log_std and value (onnxruntime, CPU) on ``observations``
+    ((maps uint8 [B, 8, L, L], orientation int32 [B]), e.g. the world's) or random ones.
+    ``model``: a path to a .onnx file (its external data beside it, as a user loads it) or the
+    serialised bytes of a model whose tensors are all inline."""
     import onnxruntime as ort
-    rng = np.random.default_rng(seed)
-    maps = rng.integers(0, 2, (batch, N_CHANNELS, L, L), dtype=np.uint8)
-    orientation = rng.integers(0, ORIENTATION_BINS, (batch,), dtype=np.int32)
+    if observations is not None:
+        maps, orientation = (np.asarray(observations[0], np.uint8), np.asarray(observations[1], np.int32))
+    else:
+        rng = np.random.default_rng(seed)
+        maps = rng.integers(0, 2, (batch, N_CHANNELS, L, L), dtype=np.uint8)
+        orientation = rng.integers(0, ORIENTATION_BINS, (batch,), dtype=np.int32)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
-    sess = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+    if isinstance(model, os.PathLike):
+        model = os.fspath(model)
+    sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
     got = sess.run(list(outputs(policy)), {"maps": maps, "orientation": orientation})
-    want = jax.jit(jax.vmap(policy))(maps, orientation)
+    want = _batched(policy, maps, orientation)
     return max(float(np.max(np.abs(np.asarray(w) - o))) for w, o in zip(want, got))
 
 
@@ -414,30 +482,69 @@ def export(path, out_dir, onnx=True):
     model = None
     if onnx:
         try:
-            model = to_onnx(policy, L, name).SerializeToString()
+            model = to_onnx(policy, L, name)
         except ImportError:
             print("onnx is not installed (pip install -e '.[export]'): no policy.onnx",
                   file=sys.stderr)
+    spec = save_bundle(policy, name, meta, out_dir, init_kwargs)   # the weights policy.onnx reads
     if model is not None:
-        try:
-            diff = onnx_max_abs_diff(policy, L, model)
-        except ImportError:
-            print("onnxruntime is not installed: policy.onnx not checked", file=sys.stderr)
-        else:
-            if diff > TOLERANCE:
-                raise ValueError(f"ONNX export of {name}: max abs diff {diff:.2e} to JAX "
-                                 f"> {TOLERANCE}")
+        diff = _add_checked(policy, spec, model, out_dir)
+        if diff is not None:
             print(f"policy.onnx: max abs diff to JAX {diff:.1e} (onnxruntime, random observations)")
-    return save_bundle(policy, name, meta, out_dir, init_kwargs, onnx=model)
+    return spec
+
+
+def _add_checked(policy, spec, model, bundle_dir):
+    """Write ``model`` as the bundle's policy.onnx (weights external), check the file against JAX
+    (None: onnxruntime is not installed) and list it in bundle.json; on a failed check the file is
+    removed and ValueError raised. Returns the max abs diff."""
+    from lite_jax.bundle import onnx_spec
+    path = write_onnx(model, bundle_dir)
+    try:
+        diff = onnx_max_abs_diff(policy, spec["observation"]["L"], path)
+    except ImportError:
+        print("onnxruntime is not installed: policy.onnx not checked", file=sys.stderr)
+        diff = None
+    if diff is not None and not diff <= TOLERANCE:
+        os.remove(path)
+        raise ValueError(f"{bundle_dir}: ONNX export of {spec['policy']}: max abs diff {diff:.2e} "
+                         f"to JAX > {TOLERANCE}")
+    spec["onnx"] = onnx_spec(path, spec["action"], external_weights=True)
+    text = json.dumps(spec, indent=2).encode()
+    checkpoint.atomic_write(os.path.join(bundle_dir, BUNDLE_JSON), lambda f: f.write(text))
+    return diff
+
+
+def add_onnx(bundle_dir):
+    """Write (or rewrite) a bundle's policy.onnx from its weights, checked against JAX, and its
+    bundle.json "onnx" section (sha256); the rest of bundle.json is kept. Returns the max abs diff."""
+    from lite_jax.bundle import load_bundle
+    policy, spec = load_bundle(bundle_dir)
+    spec.pop("onnx", None)
+    diff = _add_checked(policy, spec, to_onnx(policy, spec["observation"]["L"], spec["policy"]), bundle_dir)
+    if diff is None:
+        raise ImportError("onnxruntime is not installed: policy.onnx written but not checked")
+    return diff
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m lite_jax.export",
                                  description=__doc__.split("\n")[0])
-    ap.add_argument("checkpoint", help="a run directory of train.py, or its policy.npz")
-    ap.add_argument("out_dir", help="the bundle directory to write")
+    ap.add_argument("checkpoint", help="a run directory of train.py, or its policy.npz (or, with no "
+                    "OUT_DIR, a bundle directory: its policy.onnx is (re)written from its weights)")
+    ap.add_argument("out_dir", nargs="?", help="the bundle directory to write")
     ap.add_argument("--no-onnx", action="store_true", help="do not write policy.onnx")
     a = ap.parse_args(argv)
+    if a.out_dir is None:
+        if not os.path.isfile(os.path.join(a.checkpoint, BUNDLE_JSON)):
+            raise SystemExit(f"error: {a.checkpoint}: not a bundle directory (no {BUNDLE_JSON}); "
+                             "give OUT_DIR to export a checkpoint")
+        try:
+            diff = add_onnx(a.checkpoint)
+        except (ValueError, NotImplementedError) as e:
+            raise SystemExit(f"error: {e}") from None
+        print(f"{a.checkpoint}/{ONNX}: max abs diff to JAX {diff:.1e} (onnxruntime, random observations)")
+        return
     try:
         spec = export(a.checkpoint, a.out_dir, onnx=not a.no_onnx)
     except (FileNotFoundError, ValueError, NotImplementedError) as e:

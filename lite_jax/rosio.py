@@ -448,7 +448,8 @@ def read_bag(path, *, depth_topic=None, info_topic=None, rgb_topic=RGB_TOPIC, la
     depth_msgs.sort(key=lambda m: m[0])
     stamps = [m[0] for m in depth_msgs]
     gaps = np.diff(stamps)
-    period = int(period_s * 1e9) if period_s else int(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else FRAME_PERIOD_NS
+    period = int(period_s * 1e9) if period_s else \
+        int(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else FRAME_PERIOD_NS
     keep, index = _frame_indices(stamps, period)
     if max_frames is not None:
         keep, index = keep[:max_frames], index[:max_frames]
@@ -517,7 +518,8 @@ def read_bag(path, *, depth_topic=None, info_topic=None, rgb_topic=RGB_TOPIC, la
     if no_pose:
         notes.append(f"{no_pose} of {len(frames)} frames without a pose {world_frame} -> {base_frame}: skipped")
     if len(keep) < len(stamps) and max_frames is None:
-        notes.append(f"{len(stamps) - len(keep)} of {len(stamps)} depth images share a {period / 1e9:.3f} s period: dropped")
+        notes.append(f"{len(stamps) - len(keep)} of {len(stamps)} depth images share a "
+                     f"{period / 1e9:.3f} s period: dropped")
     meta = {"camera_height": height, "camera_pitch_deg": pitch, "period_s": period / 1e9, "notes": notes,
             "world_frame": world_frame, "source": f"{p} ({depth_topic}, pose {pose_source} "
                                                    f"{world_frame} -> {base_frame})"}

@@ -26,7 +26,7 @@ from envs.maps import (
     read_ros_yaml,
     ros_labels,
 )
-from envs.multifloor import (
+from lite_jax.multifloor import (
     MultiFloorWorld,
     depth_scenes,
     generate_buildings,
@@ -118,7 +118,8 @@ def test_the_cli_replays_a_bag_into_decisions_mcap_and_nav2_maps(tmp_path):
     frame_stamp = dict(zip([int(r["frame"]) for r in rows], stamps))
     for (t, m), r in zip(by["/lite/goal"], goals):
         assert m.header.frame_id == "map" and t == frame_stamp[int(r["frame"])]
-        assert (m.pose.position.x, m.pose.position.y) == pytest.approx((float(r["goal_x"]), float(r["goal_y"])), abs=1e-4)
+        goal = (float(r["goal_x"]), float(r["goal_y"]))
+        assert (m.pose.position.x, m.pose.position.y) == pytest.approx(goal, abs=1e-4)
     assert by["/lite/state"][0][1].data == "ExploringFloor"
     t, grid = by["/lite/belief"][-1]
     assert t == stamps[-1] and (grid.info.width, grid.info.height) == (240, 240)
@@ -147,7 +148,8 @@ def _robot_bag(path, storage="sqlite3", *, drop=(), tf_gap=(), odom=False):
 
     def hdr(t, frame):
         kw = dict(seq=0) if ros1 else {}
-        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round(t % 1 * 1e9))),
+        stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round(t % 1 * 1e9)))
+        return T["std_msgs/msg/Header"](stamp=stamp,
                                         frame_id=frame, **kw)
 
     def tfs(t, parent, child, xyz, q):
@@ -262,7 +264,8 @@ def test_tf_gaps_are_frames_without_a_pose(tmp_path):
 
 def test_bag_errors_name_the_topic_and_the_frames(tmp_path):
     path = _robot_bag(tmp_path / "r")
-    with pytest.raises(rosio.BagError, match=r"no depth topic '/nope'; image topics in the bag: /camera/depth/image_raw"):
+    with pytest.raises(rosio.BagError,
+                       match=r"no depth topic '/nope'; image topics in the bag: /camera/depth/image_raw"):
         rosio.read_bag(path, depth_topic="/nope")
     with pytest.raises(rosio.BagError, match=r"no tf path from map to base_footprint.*frames in the bag: "
                                              r"base_link, camera_depth_optical_frame, camera_link, map, odom"):
