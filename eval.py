@@ -20,8 +20,8 @@ episodes/s), figure3.png, video-*.gif, paired.md (every row against Nearest Fron
   python eval.py --multi-floor --buildings 4 --methods random,nearest_frontier   # Table III
   python eval.py --multi-floor --meshes scans/ --up y      # real buildings (GLB / OBJ / PLY, metres)
 
---multi-floor runs every method inside the floor-stair topology (envs.multifloor) on procedural
-buildings of the held-out split (--split test: keys envs.multifloor.building_key, disjoint from
+--multi-floor runs every method inside the floor-stair topology (lite_jax.multifloor) on procedural
+buildings of the held-out split (--split test: keys lite_jax.multifloor.building_key, disjoint from
 train and val by construction), or on the building meshes of --meshes, and writes table3.md /
 table3.csv / table3.json, paired.md (CR, Steps and SR against Nearest Frontier, or --paired-with's
 method, building episode by building episode), map-*.png (each floor's final map) and
@@ -50,8 +50,6 @@ from envs.depth import CAMERA_PITCH_DEG
 from envs.floor import FloorError, stack_floors
 from envs.maps import belief_labels, fit_M, load_map_folder, map_files, save_ros_map
 from envs.mesh_import import MESH_EXTENSIONS, UP_CHOICES, load_building_meshes
-from envs.multifloor import (SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes,
-                             topology_for)
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
@@ -59,6 +57,8 @@ from lite_jax.bundle import BundleError, load_any
 from lite_jax.config import _coerce
 from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
                                 baseline, check_oracle_constants, oracle_label)
+from lite_jax.multifloor import (SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes,
+                                 topology_for)
 from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
@@ -160,7 +160,8 @@ def load_dataset(name, a, checkpoints):
     if M is None:   # --map-M auto: the smallest multiple of L holding every map and the training M
         L, train_M = world_overrides(a.set).get("L", base.L), max([0] + [c.world.M for c in checkpoints])
         try:
-            M, big = fit_M(map_files(name)[:a.floors], L, train_M, world_overrides(a.set).get("cell_size", base.cell_size))
+            M, big = fit_M(map_files(name)[:a.floors], L, train_M,
+                           world_overrides(a.set).get("cell_size", base.cell_size))
         except FloorError as e:
             subs = sorted(p.name for p in Path(name).iterdir() if p.is_dir())
             fail(f"{e}" + (f" (subfolders: {', '.join(subs[:5])})" if subs else ""))
@@ -528,7 +529,8 @@ def main(argv=None):
     over = world_overrides(a.set)
     if a.checkpoint is None:   # the shipped policies join the default sweep
         a.checkpoint = [] if a.methods != ",".join(TABLE_METHODS) else \
-            [str(SHIPPED / n) for n in ("lite2d", "lite2d_imitation", "ans_global") if (SHIPPED / n / "bundle.json").exists()]
+            [str(SHIPPED / n) for n in ("lite2d", "lite2d_imitation", "ans_global")
+             if (SHIPPED / n / "bundle.json").exists()]
     checkpoints = load_checkpoints(a.checkpoint)
     if checkpoints and over.get("L", checkpoints[0].world.L) != checkpoints[0].world.L:
         fail(f"--set L: the checkpoints' policies take L={checkpoints[0].world.L}")

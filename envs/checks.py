@@ -1,8 +1,8 @@
 """Field checks of the config dataclasses (WorldConfig, PPOConfig, TrainConfig), one mechanism.
 
-``check(obj, rules)``: ``rules`` is a sequence of (key, ok, allowed): ``ok(obj)`` is evaluated
-after every field's type is checked, in order, so a later rule may rely on the earlier ones (``M % L`` after ``L >= 1``); the first
-rule that fails raises ``ValueError("Class.key: allowed (got value)")``.
+``check(obj, rules)``: ``rules`` is a sequence of (key, ok, allowed): ``ok(obj)`` is evaluated after
+every field's type is checked, in order, so a later rule may rely on the earlier ones (``M % L``
+after ``L >= 1``); the first rule that fails raises ``ValueError("Class.key: allowed (got value)")``.
 """
 import dataclasses
 import math

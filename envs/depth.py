@@ -1,14 +1,14 @@
 """An RGB-free depth camera in 3D buildings via ``mjx.ray``, with the hit geom's semantic label.
 
 A pinhole camera at ``camera_height`` above the agent's ground z looks along its yaw, pitched down
-by ``camera_pitch_deg`` about its right axis (no roll). Its intrinsics (fx, fy, cx, cy) follow OpenCV's convention (pixel (v, u) has its centre at
-(u, v)); the simulator's camera has square pixels, a horizontal FOV ``hfov_deg`` and the principal
-point in the image centre (``hfov_intrinsics``). Pixel (v, u) has the camera-frame direction
-forward + a right + b up with a = (u - cx) / fx, b = -(v - cy) / fy: the forward component is 1,
-so ``mjx.ray``'s distance along that vector is the depth along the optical axis (z-depth, as a
-depth camera reports it). Pixels with no hit
-within ``range_m`` (z-depth) read ``inf`` and label 0. Labels are the simulator's semantic
-sensor: 1 wall, 2 floor, 3 stair (``envs.building`` geom groups + 1), 0 nothing.
+by ``camera_pitch_deg`` about its right axis (no roll). Its intrinsics (fx, fy, cx, cy) follow
+OpenCV's convention (pixel (v, u) has its centre at (u, v)); the simulator's camera has square
+pixels, a horizontal FOV ``hfov_deg`` and the principal point in the image centre
+(``hfov_intrinsics``). Pixel (v, u) has the camera-frame direction forward + a right + b up with
+a = (u - cx) / fx, b = -(v - cy) / fy: the forward component is 1, so ``mjx.ray``'s distance along
+that vector is the depth along the optical axis (z-depth, as a depth camera reports it). Pixels
+with no hit within ``range_m`` (z-depth) read ``inf`` and label 0. Labels are the simulator's
+semantic sensor: 1 wall, 2 floor, 3 stair (``envs.building`` geom groups + 1), 0 nothing.
 
 ``depth_camera`` is one building and one pose; ``jax.vmap`` it over buildings (their
 ``SceneArrays`` and poses) with one shared mjx Model (every building padded to the same geom

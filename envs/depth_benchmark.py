@@ -3,11 +3,11 @@
   python -m envs.depth_benchmark                         # B = 1, 4 at 64x80 and 120x160 (CPU: quick)
   python -m envs.depth_benchmark --batches 64,256 --preset hm3d --no-append
 
-Each timed call is one ``jit(vmap(depth_camera))`` over B buildings (padded to one geom count,
-one shared mjx Model) at B random navigable poses; compile time is excluded and printed. The
-buildings are generated once (``--preset``, 2-4 floors); the geom count is the batch's largest.
-A batch that fails (out of memory) is reported and skipped. Rows go to BENCHMARKS.md (``envs.benchmark.append_rows``). JAX's GPU memory preallocation is left
-at its default.
+Each timed call is one ``jit(vmap(depth_camera))`` over B buildings (padded to one geom count, one
+shared mjx Model) at B random navigable poses; compile time is excluded and printed. The buildings
+are generated once (``--preset``, 2-4 floors); the geom count is the batch's largest. A batch that
+fails (out of memory) is reported and skipped. Rows go to BENCHMARKS.md
+(``envs.benchmark.append_rows``). JAX's GPU memory preallocation is left at its default.
 """
 import argparse
 import datetime

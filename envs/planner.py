@@ -7,13 +7,14 @@ cell of the other. Run to convergence it agrees with scikit-fmm
 (``order=1``; see tests/test_planner.py for the tolerance).
 
 In the world the field lives on a coarse planning window (the local map at decision time, every
-``stride`` cells pooled) and is warm-started: a few sweeps per frame on the current known
-map, so it tracks obstacles as they are discovered and costs a fixed amount per frame. Known
-obstacles are dilated by the agent's radius; unknown space counts as free (it is what the agent
-explores); values that a new obstacle invalidates are raised back to their source at once. The goal is a soft source: every free cell starts at ``goal_weight`` x its straight-line
-distance to the goal, so before the wave arrives the agent heads straight for the goal, a goal
-in an obstacle or in unreachable space leads to the reachable cell nearest to it, and the
-planner can never hang: the field is finite and descending it always ends at a local minimum.
+``stride`` cells pooled) and is warm-started: a few sweeps per frame on the current known map, so it
+tracks obstacles as they are discovered and costs a fixed amount per frame. Known obstacles are
+dilated by the agent's radius; unknown space counts as free (it is what the agent explores); values
+that a new obstacle invalidates are raised back to their source at once. The goal is a soft source:
+every free cell starts at ``goal_weight`` x its straight-line distance to the goal, so before the
+wave arrives the agent heads straight for the goal, a goal in an obstacle or in unreachable space
+leads to the reachable cell nearest to it, and the planner can never hang: the field is finite and
+descending it always ends at a local minimum.
 """
 import jax
 import jax.numpy as jnp

@@ -42,8 +42,9 @@ def depth_to_points(depth, pose, *, hfov_deg=HFOV_DEG, intrinsics=None, camera_h
                     camera_pitch_deg=CAMERA_PITCH_DEG, range_m=RANGE_M):
     """(points float32 [H, W, 3] in the world, hit bool [H, W], valid bool [H, W]) of a z-depth
     image at ``pose`` (x, y, z, yaw) by the camera of ``intrinsics`` (fx, fy, cx, cy; default the
-    simulator's of ``hfov_deg``), pitched down by ``camera_pitch_deg``. Valid: a reading (not NaN, > 0); hit: a reading within
-    ``range_m``; a valid pixel without a hit (inf or beyond range) is placed at z-depth ``range_m``."""
+    simulator's of ``hfov_deg``), pitched down by ``camera_pitch_deg``. Valid: a reading (not
+    NaN, > 0); hit: a reading within ``range_m``; a valid pixel without a hit (inf or beyond
+    range) is placed at z-depth ``range_m``."""
     H, W = depth.shape
     pos, rot = camera_frame(pose, camera_height, camera_pitch_deg)
     valid = depth > 0                                   # False for NaN

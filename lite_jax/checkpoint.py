@@ -118,7 +118,8 @@ def load(path, like):
         missing, extra = set(want) - have, have - set(want)
         if missing or extra:
             raise ValueError(f"{path}: checkpoint does not match the model: missing "
-                             f"{[cut(k) for k in sorted(missing)[:5]]}, unexpected {[cut(k) for k in sorted(extra)[:5]]}")
+                             f"{[cut(k) for k in sorted(missing)[:5]]}, "
+                             f"unexpected {[cut(k) for k in sorted(extra)[:5]]}")
         out = []
         for k, ref in want.items():
             a = npz_array(z, k, path, ref.shape, ref.dtype)

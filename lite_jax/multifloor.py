@@ -74,10 +74,11 @@ class MultiFloorWorld:
     """The 2D world (``world_config``) on each floor, the topology (``topology_config``; default:
     the world's M, cell size and success coverage, ``floor_budget`` = the world's episode) and a
     sensor (``sensing`` "2d" or "depth"; depth needs ``model``, the mjx Model of
-    ``envs.depth.scene_model`` shared by the buildings' scenes, and images of ``depth_hw`` pixels
-    at ``camera_height`` m, pitched down by ``camera_pitch_deg``). ``frames_per_floor``: the frame budget per floor of a building
-    (default 1.5 x the world's episode). ``known_coverage``: f_done may use the floor's true
-    explored ratio (simulation); False: only T_thre and the time budget, as on a robot."""
+    ``envs.depth.scene_model`` shared by the buildings' scenes, and images of ``depth_hw`` pixels at
+    ``camera_height`` m, pitched down by ``camera_pitch_deg``). ``frames_per_floor``: the frame
+    budget per floor of a building (default 1.5 x the world's episode). ``known_coverage``: f_done
+    may use the floor's true explored ratio (simulation); False: only T_thre and the time budget, as
+    on a robot."""
 
     def __init__(self, world_config=WorldConfig(), topology_config=None, sensing="2d", *,
                  frames_per_floor=None, model=None, depth_hw=(64, 80), camera_height=CAMERA_HEIGHT,

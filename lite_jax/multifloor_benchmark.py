@@ -1,8 +1,8 @@
 """Multi-floor speed: frames per second of MultiFloorWorld (the 2D world, the floor-stair topology
 and the policy switcher; Nearest Frontier chooses the goals) over batches of procedural buildings.
 
-  python -m envs.multifloor_benchmark                          # B = 1, 16, 64 at M=240 and M=480
-  python -m envs.multifloor_benchmark --batches 1,4 --Ms 240 --no-append
+  python -m lite_jax.multifloor_benchmark                      # B = 1, 16, 64 at M=240 and M=480
+  python -m lite_jax.multifloor_benchmark --batches 1,4 --Ms 240 --no-append
 
 Each measurement is one compiled ``lax.scan`` over decisions of ``jit(vmap(step))`` from the
 buildings' reset, as ``run_building_episodes`` runs them (compile time excluded and printed): a
@@ -18,9 +18,9 @@ import jax.numpy as jnp
 
 from envs.benchmark import append_rows, commit, machine
 from envs.building import stack_buildings
-from envs.multifloor import MultiFloorWorld, generate_buildings
 from envs.world import WorldConfig
 from lite_jax.explorers import nearest_frontier
+from lite_jax.multifloor import MultiFloorWorld, generate_buildings
 
 
 def bench(mfw, buildings, decisions):

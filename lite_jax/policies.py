@@ -7,16 +7,16 @@ Every policy maps ONE observation to (head, log_std [2], value []), head the mea
                four of the observed G x G global map max-pooled to L x L (envs.world.Observation);
                cast to the parameters' dtype (float32).
   orientation: int32 [] heading in 5-degree bins, 0..71.
-The action a_t is a global goal (x, y) = (col, row) in the local L x L map (lite2d_global: in
-the observed G x G global map; ``goal_action`` writes either in the local map's frame). The policy
-gives a diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps a
-sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO
-takes the log-prob (``normal_log_prob``) of u, not of the squashed goal, so no change-of-variables
-term is needed. log_std is a learnable, state-independent vector (PPO convention), initialised
-at log(pi / sqrt 3): the std of the logistic distribution, whose sigmoid is uniform, so an
-untrained policy spreads its goals over the local map about as the random-goal explorer does. LITE-2D with state_std=True adds a
-state-dependent part (a zero-initialised linear map of the pooled tokens, bounded to +-2), so
-the policy can be sharp where it knows the goal and wide where it does not.
+The action a_t is a global goal (x, y) = (col, row) in the local L x L map (lite2d_global: in the
+observed G x G global map; ``goal_action`` writes either in the local map's frame). The policy gives
+a diagonal Normal over a pre-squash goal u in R^2; ``goal_from_sample(u, L) = sigmoid(u) * L`` maps
+a sample to the map (as ANS does); LITE-2D's mean is the soft-argmax of per-patch logits. PPO takes
+the log-prob (``normal_log_prob``) of u, not of the squashed goal, so no change-of-variables term is
+needed. log_std is a learnable, state-independent vector (PPO convention), initialised at
+log(pi / sqrt 3): the std of the logistic distribution, whose sigmoid is uniform, so an untrained
+policy spreads its goals over the local map about as the random-goal explorer does. LITE-2D with
+state_std=True adds a state-dependent part (a zero-initialised linear map of the pooled tokens,
+bounded to +-2), so the policy can be sharp where it knows the goal and wide where it does not.
 """
 import math
 

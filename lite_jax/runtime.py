@@ -6,7 +6,7 @@
       d = explorer.step(depth, (fx, fy, cx, cy), pose)
       robot.go_to(d.goal)                          # (x, y) m in the world frame; d.stop at the end
 
-It runs the simulator's own code for a frame (``envs.multifloor.MultiFloorWorld``): the semantic
+It runs the simulator's own code for a frame (``lite_jax.multifloor.MultiFloorWorld``): the semantic
 mapping of the depth image (``map_depth``), the floor-stair topology with its state machine and the
 policy switcher (``perceive``, ``decide``), and the 2D explorer every ``frames_per_goal`` frames. The
 robot's pose replaces the simulator's planner and the robot's own navigation drives to the goal, so
@@ -21,10 +21,10 @@ z-depth (metres, or integers times ``depth_scale``: 0.001 for a 16-bit PNG in mm
 the first pose unless ``origin`` (world (x, y) of cell (0, 0)) is given.
 
 Robustness: a frame never raises. NaN, zero or missing depth maps nothing (the pixels have no
-reading); +inf is no return within the range (free space up to it) except lone +inf pixels amid
-near readings and -inf, which are implausible and read as NaN; a non-finite pose or bad intrinsics skip the frame; missing frames (``frame_index``
-jumps) count as time passed; a pose jump is reported; a failing stair detector means no stairs this
-frame. ``Decision.events`` says what happened.
+reading); +inf is no return within the range (free space up to it) except lone +inf pixels amid near
+readings and -inf, which are implausible and read as NaN; a non-finite pose or bad intrinsics skip
+the frame; missing frames (``frame_index`` jumps) count as time passed; a pose jump is reported; a
+failing stair detector means no stairs this frame. ``Decision.events`` says what happened.
 
   python -m lite_jax.runtime replay RECORDING OUT [--bundle B | --explorer NAME] [--stairs S]
   python -m lite_jax.runtime replay BAG OUT --world-frame map --base-frame base_link   # ROS 1 / 2 bags
@@ -45,12 +45,12 @@ import numpy as np
 
 from envs.building import LABEL_STAIR
 from envs.depth import CAMERA_HEIGHT, CAMERA_PITCH_DEG, hfov_intrinsics
-from envs.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from envs.pytree import replace
 from envs.safe_yaml import cut, short
 from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
 from lite_jax.explorers import BASELINES
+from lite_jax.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
 from lite_jax.rollout import AS_TRAINED, GoalRule, add_goal_rule_flags, goal_rule_from_flags, learned_goals
 from lite_jax.topology import STATES
 
@@ -307,7 +307,8 @@ class Explorer:
                 events.append("no valid depth pixel (all 0 or NaN): mapped nothing this frame")
             elif valid.size and float(np.median(valid)) > DEPTH_MM_M:
                 self._implausible("depth_in_mm", f"median depth {float(np.median(valid)):.0f} m: millimetres read "
-                                  f"as metres? (give depth_scale, 0.001 for mm; this one is {self.depth_scale})", events)
+                                  f"as metres? (give depth_scale, 0.001 for mm; this one is {self.depth_scale})",
+                                  events)
         if self.shape is not None and d.shape != self.shape and depth is not None:
             events.append(f"depth image size changed {self.shape} -> {d.shape}")
         self.shape = d.shape
@@ -381,7 +382,8 @@ class RecordingError(ValueError):
     pass
 
 
-META = ("origin", "budget", "floor_budget", "camera_height", "camera_pitch_deg", "depth_scale")  # a recording's optional settings
+# a recording's optional settings
+META = ("origin", "budget", "floor_budget", "camera_height", "camera_pitch_deg", "depth_scale")
 
 
 def load_recording(path):
@@ -448,7 +450,8 @@ def _load_npz(z, path):
     for name in ("labels", "rgb", "frame_index"):
         if name in z.files:
             opt[name] = arr(name)
-            if len(opt[name]) != n or (name == "frame_index" and (opt[name].ndim != 1 or opt[name].dtype.kind not in "iu")):
+            if len(opt[name]) != n or (name == "frame_index"
+                                       and (opt[name].ndim != 1 or opt[name].dtype.kind not in "iu")):
                 raise RecordingError(f"{path}: {name}: {opt[name].dtype}{list(opt[name].shape)}; expected one per "
                                      f"frame ({n}{', integers' if name == 'frame_index' else ''})")
     frames = []
@@ -485,7 +488,8 @@ def _load_folder(path):
     except (KeyError, ValueError, TypeError, csv.Error) as e:
         raise RecordingError(f"{poses_path}: expected columns frame, x, y, z, yaw of numbers ({cut(str(e))})") from None
     if not poses:
-        raise RecordingError(f"{poses_path}: no frames (no rows under the header frame, x, y, z, yaw): nothing to replay")
+        raise RecordingError(f"{poses_path}: no frames (no rows under the header frame, x, y, z, yaw): "
+                             "nothing to replay")
     if not any(np.all(np.isfinite(p)) for _, p in poses):
         raise RecordingError(f"{poses_path}: no usable pose: every row's x, y, z, yaw has a NaN or inf")
 
@@ -731,7 +735,7 @@ def main(argv=None):
 
 def _record(a):
     from envs.depth import scene_model
-    from envs.multifloor import depth_scenes, generate_buildings, record_episode
+    from lite_jax.multifloor import depth_scenes, generate_buildings, record_episode
     from lite_jax.checkpoint import atomic_write
     if a.explorer not in BASELINES:
         sys.exit(f"lite_jax.runtime record: --explorer {a.explorer!r}; valid: {', '.join(BASELINES)}")

@@ -30,12 +30,12 @@ import numpy as np  # noqa: E402
 
 from envs.benchmark import append_rows, commit, machine  # noqa: E402
 from envs.depth import scene_model  # noqa: E402
-from envs.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, generate_buildings,  # noqa: E402
-                             record_episode)
 from envs.world import WorldConfig  # noqa: E402
 from lite_jax.bundle import load_bundle  # noqa: E402
 from lite_jax.explorers import BASELINES  # noqa: E402
 from envs.semantic_map import free_ray_length  # noqa: E402
+from lite_jax.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, generate_buildings,  # noqa: E402
+                                 record_episode)
 from lite_jax.runtime import Explorer  # noqa: E402
 
 BUNDLES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bundles")

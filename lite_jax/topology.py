@@ -21,10 +21,11 @@ attempt and after ``max_fails`` is unreachable; a floor with nothing left but tr
 routes through them to the nearest floor with work left; a stair seen from both its floors
 before it is climbed is one edge, resolved, where the heights seen join the two floors; stair
 cells below the floor are a stair apart from those above it (stairs stacked in one stairwell);
-GoingToStair with no stair to go to is AllExplored; GoingToStair holds its k* unless another
-stair is ``stair_hysteresis`` nearer; in OnStair the stair cells seen from on the flight extend its rectangle's far end (a stair is often
-seen only in part from its floor), and at its foot (z still at the floor) a fuller view refits it
-(the agent stays OnStair within match_margin past the refitted entrance end);
+GoingToStair with no stair to go to is AllExplored; GoingToStair holds its k* unless another stair
+is ``stair_hysteresis`` nearer; in OnStair the stair cells seen from on the flight extend its
+rectangle's far end (a stair is often seen only in part from its floor), and at its foot (z still at
+the floor) a fuller view refits it (the agent stays OnStair within match_margin past the refitted
+entrance end);
 stair cells close together are one stair and, where the stair's heights are known (a depth
 camera's points, ``stair_z``) and rise, its run is along their gradient (``fit_rectangle``);
 in OnStair the goal follows those heights (``climb_goal``: past the far end where it reaches
@@ -670,7 +671,8 @@ class FloorStairTopology:
                 k = order[j]
                 r = jax.tree.map(lambda a: a[k], inst)
                 ok = r.cells >= c.min_stair_cells
-                near = inside_rectangle(r.centre, rect, c.match_margin) | inside_rectangle(rect.centre, r, c.match_margin)
+                near = (inside_rectangle(r.centre, rect, c.match_margin)
+                        | inside_rectangle(rect.centre, r, c.match_margin))
                 # a part going down is not the stair going up from here, nor one coming up here
                 # from below the other way round (where heights are known)
                 z_a = topo.z[jnp.maximum(fa, 0)]
@@ -712,9 +714,11 @@ class FloorStairTopology:
             side = entrance_side(rc, rect.centre[s], rect.axis[s])
             return replace(topo, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
                            half_wid=rect.half_wid, cells=rect.cells, z_lo=z_lo, z_hi=z_hi, valid=valid,
-                           floor_a=fa, floor_b=fb, visited=visited, overflow=overflow, stair_cells=topo.stair_cells.at[f].set(cells),
+                           floor_a=fa, floor_b=fb, visited=visited, overflow=overflow,
+                           stair_cells=topo.stair_cells.at[f].set(cells),
                            fails=jnp.where(fresh, 0, topo.fails), unreachable=topo.unreachable & ~fresh,
-                           entrance=jnp.where(fresh, 1.0, topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s]))),
+                           entrance=jnp.where(fresh, 1.0,
+                                              topo.entrance.at[s].set(jnp.where(refit, side, topo.entrance[s]))),
                            climb_map=topo.climb_map & ~refit)
 
         return lazy_cond(may, grow, lambda t: t, topo)   # rare: batched, a select would run it every frame
@@ -763,8 +767,9 @@ class FloorStairTopology:
                      jnp.maximum(old.cells, (4 * hl * hw).astype(jnp.int32)))
         rect = jax.tree.map(lambda a, v: a.at[s].set(jnp.where(fit.cells >= c.min_stair_cells, v, a[s])),
                             edge_rects(topo), refit)
-        return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis, half_len=rect.half_len,
-                       half_wid=rect.half_wid, cells=rect.cells, climb_seen=topo.climb_seen | stair_obs,
+        return replace(topo, climb_map=climb, climb_z=climb_z, centre=rect.centre, axis=rect.axis,
+                       half_len=rect.half_len, half_wid=rect.half_wid, cells=rect.cells,
+                       climb_seen=topo.climb_seen | stair_obs,
                        climb_seen_z=jnp.where(stair_obs & first(topo.climb_seen_z), stair_z, topo.climb_seen_z))
 
     def _transition(self, topo, rc, coverage):

@@ -17,8 +17,8 @@ from envs.building import (LABEL_STAIR, STAIR, building_boxes, building_mesh, ex
 from envs.floor import (BLOCKED, EXPLORABLE, NAVIGABLE, OCCUPIED, OUTSIDE, FloorError,
                         navigable_and_explorable)
 from envs.mesh_import import load_building_mesh
-from envs.multifloor import building_key
 from envs.world import World, WorldConfig
+from lite_jax.multifloor import building_key
 
 SEEDS = range(8)
 HM3D = range(6, 14)   # hm3d test-split buildings: some with two stairs on a pair, some start above
@@ -136,7 +136,7 @@ def test_every_stair_end_is_reachable_by_the_planner(preset, buildings, hm3d_bui
     """The local planner (0.1 m cells, obstacles grown by the agent's radius, moving between
     4-neighbours) reaches every stair end of the building from the start, on every alignment of
     its window. On each floor, heading for a stair (its cells free, the other stairs' obstacles,
-    as envs.multifloor plans), a point 0.25 m onto its open end and one 0.6 m out on its landing
+    as lite_jax.multifloor plans), a point 0.25 m onto its open end and one 0.6 m out on its landing
     are in one component with the landings of the floor's other stairs (the ways in from other
     floors) and, on the start floor, with the start."""
     bs = buildings if preset == "small" else hm3d_buildings
@@ -319,7 +319,8 @@ def surface_scan(b, rng, noise=0.01):
         n = box.face_normals
         axis = np.array([np.cos(yaw[i]), np.sin(yaw[i]), 0.0])
         keep = (n[:, 2] > 0.9) | (n @ axis < -0.9)
-        V.append(box.vertices[box.faces[keep]].reshape(-1, 3)); Q.append(None)
+        V.append(box.vertices[box.faces[keep]].reshape(-1, 3))
+        Q.append(None)
     tris = []
     for v, q in zip(V, Q):
         v = np.asarray(v, float)

@@ -258,7 +258,8 @@ def test_cli_errors_are_clear(tmp_path):
         ev.main(["--paired-with", "nope", "--methods", "random"])
     with pytest.raises(SystemExit, match="--goal-std-scale -0.5: expected a finite number >= 0"):
         ev.main(["--goal-std-scale", "-0.5", "--methods", "random"])
-    with pytest.raises(SystemExit, match="--oracle-reveal-m / --oracle-path-offset-m: expected finite metres, >= 0 / > 0, got 0.75 / 0.0"):
+    with pytest.raises(SystemExit, match="--oracle-reveal-m / --oracle-path-offset-m: expected finite metres, "
+                                         ">= 0 / > 0, got 0.75 / 0.0"):
         ev.main(["--oracle-path-offset-m", "0", "--methods", "oracle_frontier"])
 
 
@@ -476,7 +477,8 @@ def test_a_bundles_own_rule_reads_its_goals_unless_flags_replace_it(tmp_path):
     write_ros_map(maps, "a", 36, 44)
     common = ["--datasets", str(maps), "--methods=", "--checkpoint", str(bundle), "--map-M", "96", "--video", "0"]
     own = ev.main(common + ["--out", str(tmp_path / "own")])["rows"]
-    spelled = ev.main(common + ["--greedy", "--snap-bias", "0.3", "--global-fallback", "--out", str(tmp_path / "f")])["rows"]
+    spelled = ev.main(common + ["--greedy", "--snap-bias", "0.3", "--global-fallback",
+                                "--out", str(tmp_path / "f")])["rows"]
     assert [r["method"] for r in own] == ["LITE-2D (mean goal) + goal-biased NF snap (A=0.3) + global fallback"]
     assert own[0]["per_episode"] == spelled[0]["per_episode"] and own[0]["method"] == spelled[0]["method"]
     ck = ev.load_checkpoints([str(bundle)])

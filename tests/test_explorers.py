@@ -233,7 +233,8 @@ def test_snap_with_global_fallback_keeps_the_snap_where_the_local_map_has_a_fron
         elsewhere = np.asarray(global_frontier_goal(world)(key, obs))
         np.testing.assert_array_equal(plain[0], raw[0])                   # no frontier: the goal stays
         np.testing.assert_allclose(got[0], elsewhere[0])                  # ... or heads for the global one
-        np.testing.assert_allclose(elsewhere[0], [0.5, 17.5])    # west (pixel column 11: cell 46), row 78: cells 17, 18 tie
+        # the global goal: west (pixel column 11: cell 46), row 78: cells 17, 18 tie
+        np.testing.assert_allclose(elsewhere[0], [0.5, 17.5])
         np.testing.assert_array_equal(got[1], plain[1])
         assert abs(plain[1][0] - 29.5) < 1.5                              # the frontier at column 29
 
@@ -396,7 +397,8 @@ def test_oracle_frontier_matches_numpy(reveal_m, path_offset_m):
     frontier it finds none and the explorer takes the global rule's goal. (The defaults and other
     constants.)"""
     import collections
-    from lite_jax.explorers import global_frontier_goal, local_belief, oracle_frontier, oracle_frontier_target, robot_cells
+    from lite_jax.explorers import (global_frontier_goal, local_belief, oracle_frontier, oracle_frontier_target,
+                                    robot_cells)
     L, B, M = 48, 7, 240
     world = World(WorldConfig(L=L, M=M))
     c = world.config

@@ -1,4 +1,4 @@
-"""Multi-floor exploration (envs/multifloor.py): its kernels against numpy references, a two-floor
+"""Multi-floor exploration (lite_jax/multifloor.py): its kernels against numpy references, a two-floor
 building explored end to end, depth sensing, vmap against single runs, and eval.py --multi-floor."""
 import csv
 import json
@@ -14,14 +14,14 @@ from envs import depth, frontier
 from envs.building import STAIR, export_building, pad_building, stack_buildings, stair_ends
 from envs.floor import EXPLORABLE, NAVIGABLE
 from envs.mesh_import import grid_size, z_up_mesh
-from envs.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, floor_coverage,
-                             generate_buildings, run_building_episodes)
 from envs.pytree import replace
 from envs.sensor import EXPLORED, OBSTACLE, VISITED
 from envs.world import WorldConfig
 from lite_jax import report
 from lite_jax import topology as T
 from lite_jax.explorers import nearest_frontier
+from lite_jax.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, floor_coverage,
+                                 generate_buildings, run_building_episodes)
 
 WORLD = WorldConfig(L=240, M=240, episode_frames=500)   # eval.py's MULTI_FLOOR_WORLD
 MFW = MultiFloorWorld(WORLD)

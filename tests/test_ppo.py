@@ -132,7 +132,8 @@ def test_ppo_learns_as_the_fallback_of_an_expert(monkeypatch):
     ts_ppo, _ = train(1, **one)
     for a, b in zip(jax.tree.leaves(ts_none.policy), jax.tree.leaves(ts_ppo.policy)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
-    with pytest.raises(ValueError, match="PPOConfig.fallback_for: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
+    with pytest.raises(ValueError,
+                       match="PPOConfig.fallback_for: unknown expert 'bogus'; valid: '' \\(none\\), nearest"):
         PPOConfig(fallback_for="bogus")
     with pytest.raises(ValueError, match="PPOConfig.imitate: 'nearest_frontier' with fallback_for='nearest_frontier'"):
         PPOConfig(fallback_for="nearest_frontier", imitate="nearest_frontier", imitate_frames=1)
@@ -172,7 +173,8 @@ def test_snap_bias_hands_the_world_the_goal_biased_frontier_cell(monkeypatch):
     from envs import floor as fl
     from lite_jax import explorers
     biases, snap_goals = [], explorers.snap_goals
-    monkeypatch.setattr(explorers, "snap_goals", lambda world, bias=None: biases.append(bias) or snap_goals(world, bias))
+    monkeypatch.setattr(explorers, "snap_goals",
+                        lambda world, bias=None: biases.append(bias) or snap_goals(world, bias))
     env, opt = GoalBandit(), adamw(3e-3)
     env.config, env.P, env.plan_offsets = _BiasCfg(), 16, fl.disk_offsets(0)
     policy = make_policy("ans_global", jax.random.PRNGKey(0), 16, hidden=32)
@@ -300,7 +302,8 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(None, ["train.log_std_lr=-0.1"])
     with pytest.raises(ValueError, match=r"PPOConfig.oracle_reveal_m / oracle_path_offset_m: .* got -1.0 / 1.0"):
         load_config(None, ["ppo.oracle_reveal_m=-1", "ppo.imitate=oracle_frontier", "ppo.imitate_frames=1"])
-    with pytest.raises(ValueError, match=r"3.0 / 1.0 are imitate=oracle_frontier's constants; imitate is 'nearest_frontier'"):
+    with pytest.raises(ValueError,
+                       match=r"3.0 / 1.0 are imitate=oracle_frontier's constants; imitate is 'nearest_frontier'"):
         load_config(None, ["ppo.oracle_reveal_m=3", "ppo.imitate=nearest_frontier", "ppo.imitate_frames=1"])
     p = tmp_path / "c.yaml"
     p.write_text("trian:\n  policy: x\n")
@@ -335,18 +338,25 @@ def test_a_bank_refresh_keeps_every_running_episode_on_its_floor():
 
 
 def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
-    """Also with Nearest Frontier imitated over the three iterations (100 frames each): the resumed
-    run continues the imitation coefficient's schedule, which follows the frames done."""
+    """The default recipe (configs/default.yaml: lite2d_mixture, the oracle imitated) at the tiny
+    world, over three iterations of 100 frames, across a bank refresh: the resumed run continues
+    the imitation coefficient's schedule (it follows the frames done) and its running episodes'
+    floors, and its final.json carries the verdict."""
     import train
     full, part = str(tmp_path / "full"), str(tmp_path / "part")
-    no_check = ["train.eval_floors=0",   # the final comparison is not what is tested here
-                "ppo.imitate=nearest_frontier", "ppo.imitate_frames=300"]
+    no_check = ["train.eval_floors=0",   # the final comparison runs once, after the resume
+                "ppo.imitate_frames=300"]
     train.main(["--run-dir", full] + TINY + no_check + ["train.iterations=3"])
     train.main(["--run-dir", part] + TINY + no_check + ["train.iterations=2"])   # "killed" after 2
     train.main(["--resume", part, "train.iterations=3", "train.eval_floors=2"])
     assert not os.path.exists(full + "/final.json")
     final = json.load(open(part + "/final.json"))   # the held-out comparison ran once
     assert 0 < final["coverage_policy"] <= 1 and 0 < final["coverage_random"] <= 1
+    assert final["verdict"] in ("above", "level", "below") and final["floors"] == 2
+    d = np.subtract(final["per_floor"]["policy"], final["per_floor"]["random"])
+    np.testing.assert_allclose([final["margin"], final["standard_error"]], [d.mean(), d.std(ddof=1) / np.sqrt(2)])
+    assert 0 < final["coverage_initial"] <= 1 and final["seconds"] > 0
+    assert json.load(open(part + "/config.json"))["train"]["policy"] == "lite2d_mixture"   # the default's
     a, _ = checkpoint.load(full + "/state.npz", checkpoint_like(full))
     b, _ = checkpoint.load(part + "/state.npz", checkpoint_like(full))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
@@ -407,8 +417,10 @@ def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_pat
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for tc, w, msg in ((TrainConfig(init_from=src, policy="ans_global"), wc, "holds a 'lite2d' policy; this run "
                         "trains train.policy='ans_global'"),
-                       (TrainConfig(init_from=src), WorldConfig(L=80, M=240), "trained at L=48; this run observes L=80"),
-                       (TrainConfig(init_from=src), WorldConfig(L=48, M=480), "trained at G=240; this run observes G=480"),
+                       (TrainConfig(init_from=src), WorldConfig(L=80, M=240),
+                        "trained at L=48; this run observes L=80"),
+                       (TrainConfig(init_from=src), WorldConfig(L=48, M=480),
+                        "trained at G=240; this run observes G=480"),
                        (TrainConfig(init_from=str(tmp_path / "none")), wc, "none does not exist")):
         with pytest.raises(ValueError, match="train.init_from: .*" + msg):
             train.initial_policy(tc, w, jax.random.PRNGKey(0))

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from envs.depth import scene_model
-from envs.multifloor import MultiFloorWorld, depth_scenes, generate_buildings, record_episode
 from envs.world import WorldConfig
 from lite_jax import runtime
 from lite_jax.bundle import load_bundle
 from lite_jax.explorers import BASELINES
+from lite_jax.multifloor import MultiFloorWorld, depth_scenes, generate_buildings, record_episode
 from lite_jax.rollout import GoalRule
 from lite_jax.runtime import Explorer
 from lite_jax.topology import STATES

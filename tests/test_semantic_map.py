@@ -8,8 +8,8 @@ import pytest
 from envs import depth, semantic_map
 from envs.building import STAIR, generate_building, make_building, mjx_scene, stair_ends
 from envs.floor import OCCUPIED, OUTSIDE
-from envs.multifloor import depth_scenes
 from lite_jax import topology as T
+from lite_jax.multifloor import depth_scenes
 from envs.sensor import EXPLORED, OBSTACLE
 
 

@@ -14,7 +14,8 @@ from lite_jax.bundle import load_bundle
 from lite_jax.rollout import policy_goals, random_goals, run_episodes
 
 SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "lite_jax", "bundles")
-NAMES = ("lite2d", "lite2d_imitation", "ans_global", "lite2d_no_frontier", "lite2d_no_attention", "lite2d_no_orientation")
+NAMES = ("lite2d", "lite2d_imitation", "ans_global", "lite2d_no_frontier", "lite2d_no_attention",
+         "lite2d_no_orientation")
 
 
 @pytest.mark.parametrize("name", NAMES)
