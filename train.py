@@ -323,13 +323,18 @@ def main(argv=None):
 
 
 def curve_tenths(metrics_path):
-    """Mean episode CR (of the episodes that ended) over the first and the last tenth of a run's
-    iterations (metrics.jsonl)."""
+    """Mean CR of the episodes that ended over the first and the last tenth of a run's iterations
+    (metrics.jsonl), each episode counted once (an iteration's mean weighted by its episodes)."""
     with open(metrics_path) as f:
-        cr = np.array([json.loads(line)["episode_coverage"] for line in f], np.float64)
-    k = max(len(cr) // 10, 1)
-    mean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
-    return {"episode_coverage_first_tenth": mean(cr[:k]), "episode_coverage_last_tenth": mean(cr[-k:])}
+        rows = [json.loads(line) for line in f]
+    cr = np.array([r["episode_coverage"] for r in rows], np.float64)
+    n = np.array([r["episodes"] for r in rows], np.float64)
+    k = max(len(rows) // 10, 1)
+
+    def mean(sl):
+        w = n[sl] * np.isfinite(cr[sl])
+        return float(np.nansum(cr[sl] * w) / w.sum()) if w.sum() > 0 else float("nan")
+    return {"episode_coverage_first_tenth": mean(slice(0, k)), "episode_coverage_last_tenth": mean(slice(-k, None))}
 
 
 VERDICTS = {"above": "above", "level": "level with (within two standard errors of)", "below": "below"}

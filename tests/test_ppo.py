@@ -367,6 +367,33 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     assert all(np.isfinite(m["imitation_nll"]) and 0 <= m["expert_found"] <= 1 for m in lines)
 
 
+def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path):
+    """A learning rate of 1e30 blows the weights up after the first iteration: train.py stops at the
+    first non-finite loss or parameter with a message naming it, and what it saved loads (finite)."""
+    import train
+    run = str(tmp_path / "run")
+    with pytest.raises(SystemExit, match=r"train.py: iteration \d+: .* training diverged"):
+        train.main(["--run-dir", run] + TINY + ["train.iterations=3", "train.lr=1e30", "train.max_grad_norm=1e30",
+                                                "train.eval_floors=0"])
+    assert not os.path.exists(run + "/final.json")
+    if os.path.exists(run + "/policy.npz"):   # iteration 1's weights, if they were still finite
+        cfg = json.load(open(run + "/config.json"))
+        checkpoint.load(run + "/policy.npz", make_policy(cfg["train"]["policy"], jax.random.PRNGKey(0),
+                                                         cfg["world"]["L"]))
+
+
+def test_the_curve_counts_each_ended_episode_once(tmp_path):
+    """final.json's first / last tenth: an iteration where one quick success ended weighs one
+    episode, not as much as one where sixteen did (early iterations end only successes)."""
+    import train
+    rows = [(0, float("nan")), (1, 0.96), (16, 0.72)] + [(4, 0.8)] * 27 + [(8, 0.9), (2, 0.6), (6, 0.85)]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps({"episodes": e, "episode_coverage": c}) + "\n"
+                                              for e, c in rows))
+    t = train.curve_tenths(str(tmp_path / "m.jsonl"))   # 33 iterations: tenths of 3
+    np.testing.assert_allclose(t["episode_coverage_first_tenth"], (0.96 + 16 * 0.72) / 17)
+    np.testing.assert_allclose(t["episode_coverage_last_tenth"], (8 * 0.9 + 2 * 0.6 + 6 * 0.85) / 16)
+
+
 def test_annealed_goal_std_schedule_and_its_errors():
     """train.goal_std_final: geometric from the first iteration's std to the last's, and Adam
     leaves log_std alone (a run that follows it: the fine-tuning test below)."""
