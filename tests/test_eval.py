@@ -177,7 +177,7 @@ def test_csv_and_json_parse_back(tmp_path):
 def test_figure3_and_video_are_readable(tiny_sweep, tmp_path):
     report.write_png(tmp_path / "f.png", report.figure3(tiny_sweep.curves))
     img = cv2.imread(str(tmp_path / "f.png"))
-    assert img.shape == (340 + 24 * 1 + 12, 2 * 520, 3)      # one legend row of three methods
+    assert img.shape == (340 + 30 + 12, 2 * 520, 3)      # one legend row (30 px) of three methods
     panels = img[:340]
     for colour in report.COLOURS[:len(SWEPT)]:      # every method's curve is drawn in both panels
         hit = np.all(panels == colour, axis=-1)
@@ -231,7 +231,7 @@ def test_cli_writes_every_output(tmp_path):
         assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
     md = (out / "table.md").read_text()
     assert "| Random goals |" in md and "| Nearest Frontier |" in md and md.count("**") >= 8
-    assert cv2.imread(str(out / "figure3.png")).shape[:2] == (340 + 36, 1040)
+    assert cv2.imread(str(out / "figure3.png")).shape[:2] == (340 + 30 + 12, 1040)
     ok, anim = cv2.imreadanimation(str(out / f"video-random-goals-{slug}-0.gif"))
     assert ok and 2 <= len(anim.frames) <= 3            # the reset and 1-2 decisions
     text = bench.read_text()

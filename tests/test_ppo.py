@@ -425,7 +425,8 @@ def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_pat
     checkpoint.save(src + "/policy.npz", a, {"policy": "lite2d", "iteration": 1, "frames": 100, "config": cfg})
     with jax.log_compiles(), caplog.at_level("WARNING"):
         train.main(["--run-dir", ft] + TINY + ["train.iterations=2", "train.eval_floors=0", "train.lr=1e-9",
-                                               f"train.init_from={src}", "train.goal_std_final=0.5"])
+                                               f"train.init_from={src}", "train.goal_std_final=0.5",
+                                               "train.policy=lite2d"])
     compiles = [m for m in (r.getMessage() for r in caplog.records)   # compiled, or read from the cache
                 if m.startswith("Finished XLA compilation of jit(update)") or "cache hit for 'jit_update'" in m]
     assert len(compiles) == 1, compiles
