@@ -56,28 +56,21 @@ def short(value, cap=80):
         if budget[0] <= 0:
             cut[0] = True
             return
-        if isinstance(v, (list, tuple)):
-            emit("[" if isinstance(v, list) else "(")
-            for i, x in enumerate(v):
+        if isinstance(v, (list, tuple, dict)):   # containers: their items until the budget is spent
+            ends = "{}" if isinstance(v, dict) else "[]" if isinstance(v, list) else "()"
+            emit(ends[0])
+            for i, x in enumerate(v.items() if isinstance(v, dict) else v):
                 if budget[0] <= 0:
                     cut[0] = True
                     return
                 if i:
                     emit(", ")
+                if isinstance(v, dict):
+                    walk(x[0])
+                    emit(": ")
+                    x = x[1]
                 walk(x)
-            emit("]" if isinstance(v, list) else ")")
-        elif isinstance(v, dict):
-            emit("{")
-            for i, (k, x) in enumerate(v.items()):
-                if budget[0] <= 0:
-                    cut[0] = True
-                    return
-                if i:
-                    emit(", ")
-                walk(k)
-                emit(": ")
-                walk(x)
-            emit("}")
+            emit(ends[1])
         elif isinstance(v, (str, bytes)):
             emit(repr(v[:cap + 1]))
         elif isinstance(v, (bool, int, float, type(None))):
