@@ -52,7 +52,7 @@ from envs.maps import belief_labels, fit_M, load_map_folder, map_files, save_ros
 from envs.mesh_import import MESH_EXTENSIONS, UP_CHOICES, load_building_meshes
 from envs.procedural import PRESETS, generate_split
 from envs.world import EnvParams, World, WorldConfig
-from lite_jax import report
+from lite_jax import report, rosio
 from lite_jax.bundle import BundleError, load_any
 from lite_jax.config import _coerce
 from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE_REVEAL_M, ORACLES, TABLE_METHODS,
@@ -284,6 +284,11 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
             fail(f"{flag} is not used with --meshes (the buildings are the meshes)")
     if (a.buildings is not None and a.buildings < 1) or (a.floors_per_building or 1) < 1:
         fail("--buildings and --floors-per-building must be at least 1")
+    if a.mcap is not None:
+        try:
+            rosio.require_ros()
+        except ImportError as e:
+            fail(f"--mcap: {e}")
     preset = a.preset or "small"
     base = checkpoints[0].world if checkpoints else \
         MULTI_FLOOR_WORLD if preset == "small" and not a.meshes else PAPER_WORLD
@@ -311,6 +316,8 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
         names, source = None, f"{preset} buildings of the {a.split} split"
     batch = stack_buildings(buildings)
     B, F = batch.cells.shape[:2]
+    if a.mcap is not None and a.mcap >= B:
+        fail(f"--mcap {a.mcap}: there are {B} buildings (0 to {B - 1})")
     model, scenes = None, None
     if a.sensing == "depth":
         from envs.depth import scene_model
@@ -324,13 +331,14 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
           f"made in {time.perf_counter() - t0:.0f} s), L={cfg.L} M={M}, {a.sensing} sensing, "
           f"{mfw.frames_per_floor} frames per floor, seeds {a.seeds}")
     batch = jax.tree.map(jnp.asarray, batch)
+    out = a.out or os.path.join("runs", "eval-multifloor-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     rows, per_building, speed, pictures = [], {}, [], []
     bar = Progress(len(methods) * len(seeds))
     for label, make in methods:
         bar.show(f"{label} compiling")
         t0 = time.perf_counter()
         choose = make(mfw.world)
-        run = jax.jit(lambda k, b, sc: run_building_episodes(mfw, b, choose, k, scenes=sc)) \
+        run = jax.jit(lambda k, b, sc: run_building_episodes(mfw, b, choose, k, scenes=sc, record=a.mcap)) \
             .lower(jax.random.PRNGKey(0), batch, scenes).compile()
         compile_s, seconds, outs = time.perf_counter() - t0, 0.0, []
         for seed in seeds:
@@ -353,11 +361,16 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
                                for s, o in zip(seeds, outs) for j in range(B)]
         speed.append({"method": label, "batch": B, "compile_s": compile_s, "seconds": seconds,
                       "frames_per_s": frames / seconds})
+        if a.mcap is not None:   # the first seed's episode in that building
+            name = f"decisions-{slug(label)}-{a.mcap}.mcap"
+            counts = rosio.write_trace_mcap(os.path.join(out, name), outs[0]["trace"]["episode"],
+                                            origin=np.asarray(batch.origin[a.mcap], np.float64),
+                                            resolution=cfg.cell_size, frames_per_goal=cfg.frames_per_goal)
+            print(f"\n{label}: building {a.mcap}, seed {seeds[0]}: {sum(counts.values())} messages in {name}")
         pictures += [(label, j, jax.tree.map(lambda x: x[j], outs[0]["topology"]),
                       jax.tree.map(lambda x: x[j], outs[0]["world"])) for j in range(min(a.video, B))]
     bar.close()
 
-    out = a.out or os.path.join("runs", "eval-multifloor-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     table = report.markdown3(rows)
     report.write_text(os.path.join(out, "table3.md"), table)
     report.write_text(os.path.join(out, "table3.csv"), report.csv3_text(rows))
@@ -467,6 +480,10 @@ def main(argv=None):
                     "e.g. --set episode_frames=1000")
     ap.add_argument("--out", help="run folder (default runs/eval-<time>)")
     ap.add_argument("--video", type=whole(0), default=1, help="episodes per method and data set to record")
+    ap.add_argument("--mcap", type=whole(0), metavar="BUILDING",
+                    help="--multi-floor: also write building BUILDING's episode (the first seed) of each method as "
+                         "MCAP (decisions-METHOD-BUILDING.mcap: goals, pose, belief and stair maps, FSM state and its "
+                         "transitions, on the simulator's 10 Hz clock; Foxglove opens it; needs .[ros])")
     ap.add_argument("--table2", action="store_true",
                     help="require table2.md: LITE-2D and its ablations (written whenever an ablation and "
                     "another of them are given)")
@@ -551,6 +568,8 @@ def main(argv=None):
         fail("no methods to evaluate: give --methods or --checkpoint")
     if (a.meshes or a.up != "auto") and not a.multi_floor:
         fail("--meshes and --up are --multi-floor options")
+    if a.mcap is not None and not a.multi_floor:
+        fail("--mcap is a --multi-floor option (a recording's replay writes MCAP: python -m lite_jax.runtime replay)")
     if a.multi_floor:
         if a.goal_trace:
             fail("--goal-trace is not used with --multi-floor")

@@ -24,6 +24,14 @@ def edges_of(known, obstacle):
     return free & unknown_nb
 
 
+def patches_with_edges(known, obstacle, P):
+    """[P^2] float, row-major: 1 for each of the P x P patches of an L x L map that holds a
+    ``edges_of`` cell, 0 for the others; all 1 where the map has none."""
+    L = known.shape[-1]
+    has = edges_of(known, obstacle).astype(jnp.float32).reshape(P, L // P, P, L // P).max((1, 3)).reshape(-1)
+    return jnp.where(has.max() > 0, has, 1.0)
+
+
 def crop(a, top_left, size, fill):
     """a[top:top+size, left:left+size] with out-of-range cells set to ``fill``."""
     h, w = a.shape

@@ -388,6 +388,23 @@ def random_frontier(world, bias=None, global_fallback=False):
     return frontier_snap(_random(world), world, bias, global_fallback)
 
 
+def random_frontier_patch(world):
+    """The centre of a uniformly random 16 x 16-cell patch of the local map among those holding a
+    frontier edge cell (any patch where there is none): ``lite2d_frontier_patches`` fed random
+    logits, its control (what that head gives without a network)."""
+    L = world.config.L
+    P = L // 16
+    centres = (jnp.arange(P, dtype=jnp.float32) + 0.5) * (L / P)
+
+    def one(key, maps):
+        k = jax.random.categorical(key, jnp.log(frontier.patches_with_edges(maps[1] > 0, maps[0] > 0, P)))
+        return jnp.stack([centres[k % P], centres[k // P]])     # (x, y) = (col, row)
+
+    def choose(key, obs):
+        return jax.vmap(one)(jax.random.split(key, obs.maps.shape[0]), obs.maps)
+    return choose
+
+
 def random_global(world):
     """Uniform random goals anywhere in the global M x M map, written in the local frame (beyond
     the local map where they fall outside it): the untrained control of ``lite2d_global``."""
@@ -408,6 +425,7 @@ BASELINES = {
     "rh_nbv": ("RH-NBV", rh_nbv),
     "random_global": ("Random global goals", random_global),
     "random_frontier": ("Random frontier", random_frontier),
+    "random_frontier_patch": ("Random frontier patch", random_frontier_patch),
 }
 # name: target(maps) -> (goal, found) of a World: the experts PPO can imitate (ppo.imitate)
 EXPERTS = {"nearest_frontier": nearest_frontier_target, "utility_frontier": utility_frontier_target}

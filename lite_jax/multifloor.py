@@ -324,14 +324,17 @@ def floor_coverage(topo, building, floor_tol_m):
     return jnp.sum(explored & explorable, (1, 2)) / jnp.maximum(jnp.sum(explorable, (1, 2)), 1)
 
 
-def run_building_episodes(mfw, buildings, choose_goal, key, max_frames=None, scenes=None):
+def run_building_episodes(mfw, buildings, choose_goal, key, max_frames=None, scenes=None, record=None):
     """One episode in each building of a batch (``envs.building.stack_buildings``, jnp arrays),
     goals from ``choose_goal(key, obs) -> [B, 2]`` local goals (any 2D explorer), all in one
     ``lax.scan`` over decisions of ``frames_per_goal`` frames, up to ``max_frames`` (default:
     frames_per_floor x the batch's floors). Returns per building: ``coverage`` [B, F] (CR of each
     floor, ``floor_coverage``), ``frames`` until AllExplored (or the frames run), ``all_explored``,
     ``path_length`` (m), ``floors_reached``, the final ``topology`` and ``world`` states, and the
-    FSM ``state``, ``floor`` and ``frame`` after every decision [T, B]."""
+    FSM ``state``, ``floor`` and ``frame`` after every decision [T, B]. ``record`` (a building's
+    index, static): the trace's ``episode`` holds that episode's ``pose`` (x, y, z, yaw), ``goal``
+    (row, col), current node's ``belief`` and ``stair_map``, FSM ``state``, ``node``, ``frame`` and
+    ``done`` after every decision (what eval.py --mcap writes), the same episode as the batch's."""
     B, F, M = buildings.cells.shape[:3]
     if M != mfw.config.M or F > mfw.fst.config.F:
         raise ValueError(f"run_building_episodes: buildings of {F} floors of {M} x {M} cells; the world "
@@ -348,7 +351,14 @@ def run_building_episodes(mfw, buildings, choose_goal, key, max_frames=None, sce
 
     def body(state, k):   # once every episode has stopped, the decisions left cost nothing
         state = jax.lax.cond(jnp.all(state.done), lambda s, k: s, decision, state, k)
-        return state, {"state": state.topo.state, "floor": state.floor, "frame": state.world.frame}
+        out = {"state": state.topo.state, "floor": state.floor, "frame": state.world.frame}
+        if record is not None:
+            j = record
+            node = jnp.maximum(state.topo.floor[j], 0)
+            out["episode"] = {"pose": state.pose[j], "goal": state.world.goal[j], "belief": state.world.belief[j],
+                              "stair_map": state.topo.stair_map[j, node], "state": state.topo.state[j],
+                              "node": state.topo.floor[j], "frame": state.world.frame[j], "done": state.done[j]}
+        return state, out
 
     state, trace = jax.lax.scan(body, state, jax.random.split(key, T))
     cov = jax.vmap(floor_coverage, (0, 0, None))(state.topo, buildings, mfw.fst.config.floor_tol_m)

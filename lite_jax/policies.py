@@ -167,6 +167,10 @@ class Lite2D:
     frontier edge cells (``envs.frontier.edges_of``) of the local and of the pooled global
     belief, derived from the 8 maps inside the policy (its input is unchanged), so the goal branch
     need not find one-cell frontiers in the explored channels itself.
+    frontier_patches=True (beyond the paper; with mixture): the goal branch scores candidates, the
+    patches that hold a frontier edge cell of the local belief: the others' logits fall by
+    MASKED_LOGIT, so the network's choice (sampled or its mean goal) is always a frontier region
+    of its own choosing; where the local map has no frontier no patch is masked.
     """
     cnn: tuple             # 3x3 stride-2 Conv2d + ReLU, total stride 16: [L, L, 8 (+2)] -> [P, P, C]
     patch: Linear | None   # token projection C -> d
@@ -184,14 +188,18 @@ class Lite2D:
     mixture: bool = static_field(default=False)
     global_goal: bool = static_field(default=False)
     frontier_input: bool = static_field(default=False)
+    frontier_patches: bool = static_field(default=False)
 
     @staticmethod
     def init(key, L, channels=(32, 64, 128, 128), d=128, depth=2, heads=4, mlp_ratio=4,
              d_orient=8, hidden=256, attention=True, orientation=True, state_std=False,
-             mixture=False, global_goal=False, frontier_input=False, goal_std=None):
+             mixture=False, global_goal=False, frontier_input=False, frontier_patches=False, goal_std=None):
         for on, what in ((state_std, "state_std"), (mixture, "mixture")):
             if on and not attention:
                 raise ValueError(f"Lite2D: {what} needs attention=True (the tokens)")
+        if frontier_patches and not (mixture and not global_goal):
+            raise ValueError("Lite2D: frontier_patches masks the local mixture's patches: it needs mixture=True "
+                             "and global_goal=False")
         keys = iter(jax.random.split(key, len(channels) + depth + 5))
         c_in = (N_CHANNELS + 2 * frontier_input,) + tuple(channels[:-1])
         cnn = tuple(Conv2d.init(next(keys), a, b, 3, stride=2, padding=1)
@@ -221,7 +229,7 @@ class Lite2D:
             goal_std = 0.5 / P if mixture else GOAL_STD_INIT
         return Lite2D(cnn, patch, pos, blocks, norm, flat, orient, actor, critic,
                       jnp.full((2,), math.log(goal_std), jnp.float32), std_head, attention,
-                      orientation, mixture, global_goal, frontier_input)
+                      orientation, mixture, global_goal, frontier_input, frontier_patches)
 
     @staticmethod
     def _features_of(cnn, maps, frontier_input=False):
@@ -257,6 +265,8 @@ class Lite2D:
         logits = _mlp(self.actor, per_token)[:, 0]                             # row-major patches
         if self.mixture:
             head = logits
+            if self.frontier_patches:   # the local belief's channels: obstacle 0, explored 1
+                head = logits - MASKED_LOGIT * (1.0 - frontier.patches_with_edges(maps[1] > 0, maps[0] > 0, P))
         else:
             p = jax.nn.softmax(logits).reshape(P, P)                           # [row, col]
             centre = (jnp.arange(P, dtype=jnp.float32) + 0.5) / P              # patch centres / L
@@ -267,6 +277,9 @@ class Lite2D:
         if self.std_head is not None:
             log_std = log_std + STD_RANGE * jnp.tanh(self.std_head(h) / STD_RANGE)
         return head, log_std, _mlp(self.critic, h)[0]
+
+
+MASKED_LOGIT = 1e4   # a masked patch's logit offset: e^-10000 of the mass, finite in log_prob and ONNX
 
 
 # --- ANS Global policy (Chaplot et al. 2020), the paper's learned baseline ------------------------
@@ -325,6 +338,8 @@ POLICIES = {
     "lite2d_global": lambda key, L, **kw: Lite2D.init(key, L, global_goal=True, **kw),
     "lite2d_frontier": lambda key, L, **kw: Lite2D.init(key, L, frontier_input=True, **kw),
     "lite2d_frontier_mixture": lambda key, L, **kw: Lite2D.init(key, L, frontier_input=True, mixture=True, **kw),
+    "lite2d_frontier_patches": lambda key, L, **kw: Lite2D.init(key, L, frontier_input=True, mixture=True,
+                                                                frontier_patches=True, **kw),
     "ans_global": lambda key, L, **kw: AnsGlobal.init(key, L, **kw),
 }
 

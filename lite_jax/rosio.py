@@ -79,6 +79,12 @@ def _require(module):
         raise ImportError(f"lite_jax.rosio needs the {module} package: {INSTALL}") from None
 
 
+def require_ros():
+    """ImportError (naming the install command) unless rosbags and mcap are installed."""
+    _require("rosbags")
+    _require("mcap")
+
+
 def is_bag(path):
     """A ROS 1 .bag, a rosbag2 folder (metadata.yaml) or one rosbag2 storage file (.db3, .mcap)."""
     p = Path(path)
@@ -715,6 +721,37 @@ class McapDecisions:
         os.chmod(self.tmp, 0o644)
         os.replace(self.tmp, self.path)
         return self.counts
+
+
+def write_trace_mcap(path, trace, *, origin, resolution, frame_id=WORLD_FRAME, frames_per_goal=25):
+    """One simulated building episode (``lite_jax.multifloor.run_building_episodes``' trace
+    ``episode`` with ``record``: per decision ``pose``, ``goal`` (row, col), ``belief``,
+    ``stair_map``, ``state``, ``node``, ``frame``, ``done``; numpy) as ``McapDecisions`` on the
+    simulator's clock (frame x FRAME_PERIOD_NS), up to the decision at which it stopped. Events:
+    the FSM's transitions.
+    Returns the messages per topic."""
+    from types import SimpleNamespace
+
+    from lite_jax.multifloor import world_xy
+    from lite_jax.topology import STATES
+    T = len(trace["frame"])
+    stop = np.nonzero(trace["done"])[0]
+    n = int(stop[0]) + 1 if stop.size else T
+    writer = McapDecisions(path, origin=origin, resolution=resolution, frame_id=frame_id, map_every=frames_per_goal)
+    prev = None
+    for i in range(n):
+        goal = np.asarray(trace["goal"][i], np.float64)
+        state = STATES[int(trace["state"][i])]
+        x, y = world_xy(goal, origin, resolution)
+        d = SimpleNamespace(goal=np.array([x, y]), goal_cell=goal.astype(np.float32), state=state,
+                            floor=int(trace["node"][i]), frame=int(trace["frame"][i]), stop=bool(trace["done"][i]),
+                            new_goal=prev is None or not np.array_equal(goal, prev.goal_cell),
+                            events=[] if prev is None or prev.state == state else [f"{prev.state} -> {state}"],
+                            belief=np.asarray(trace["belief"][i]), stair_map=np.asarray(trace["stair_map"][i]))
+        writer.add(d, np.asarray(trace["pose"][i], np.float64), d.frame * FRAME_PERIOD_NS, last=i == n - 1)
+        prev = d
+    writer.close()
+    return dict(writer.counts)
 
 
 def read_mcap(path):

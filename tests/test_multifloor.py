@@ -18,6 +18,7 @@ from envs.pytree import replace
 from envs.sensor import EXPLORED, OBSTACLE, VISITED
 from envs.world import WorldConfig
 from lite_jax import report
+from lite_jax.rosio import read_mcap
 from lite_jax import topology as T
 from lite_jax.explorers import nearest_frontier
 from lite_jax.multifloor import (MultiFloorWorld, cell_pose, depth_scenes, floor_coverage,
@@ -277,7 +278,7 @@ def test_cli_multi_floor_on_building_meshes_writes_every_output(buildings, tmp_p
     (folder / "notes.txt").write_text("not a mesh")
     out = tmp_path / "run"
     res = ev.main(["--multi-floor", "--meshes", str(folder), "--up", "z", "--methods", "nearest_frontier",
-                   "--frames-per-floor", "50", "--set", "L=120", "--video", "1", "--out", str(out)])
+                   "--frames-per-floor", "50", "--set", "L=120", "--video", "1", "--mcap", "1", "--out", str(out)])
     assert res["meshes"] == ["a.obj", "b.obj"] and res["floors"] == [2, 2]
     need = max(grid_size(z_up_mesh(folder / n, "z")[0]) for n in res["meshes"])
     M = res["world"]["M"]
@@ -285,15 +286,28 @@ def test_cli_multi_floor_on_building_meshes_writes_every_output(buildings, tmp_p
     assert [(r["method"], r["buildings"], r["floors"]) for r in res["rows"]] == [("Nearest Frontier", 2, 4)]
     assert all(0.05 < max(r["coverage"]) <= 1.0 for r in res["buildings"]["Nearest Frontier"])
     files = {p.name for p in out.iterdir()}
-    assert files == {"table3.md", "table3.csv", "table3.json"} | {
+    assert files == {"table3.md", "table3.csv", "table3.json", "decisions-nearest-frontier-1.mcap"} | {
         f"{k}-nearest-frontier-0{f}.png" for k, f in (("map", "-floor0"), ("map", "-floor1"), ("topology", ""))}
+    # --mcap 1: building 1's episode as Foxglove reads it, ending where table3.json says it did
+    msgs = read_mcap(out / "decisions-nearest-frontier-1.mcap")
+    by = {t: [(ns, m) for tt, ns, m in msgs if tt == t] for t in {t for t, _, _ in msgs}}
+    assert set(by) >= {"/lite/goal", "/lite/pose", "/lite/belief", "/lite/stairs", "/lite/state"}
+    stamps = [ns for _, ns, _ in msgs]
+    assert stamps == sorted(stamps) and stamps[0] > 0
+    last_frame = res["buildings"]["Nearest Frontier"][1]["frames"]
+    assert by["/lite/pose"][-1][0] == pytest.approx(last_frame * 1e8, abs=25 * 1e8)
+    grid = by["/lite/belief"][-1][1]
+    assert (grid.info.width, grid.info.height, grid.info.resolution) == (M, M, pytest.approx(0.05))
+    data = np.asarray(grid.data)
+    assert set(np.unique(data)) <= {-1, 0, 100} and (data == 0).sum() > 100 and (data == 100).sum() > 10
+    assert len(by["/lite/goal"]) >= 2 and by["/lite/state"][0][1].data == "ExploringFloor"
     saved = json.loads((out / "table3.json").read_text())
     assert saved["rows"] == res["rows"] and saved["world"]["L"] == 120 and saved["frames_per_floor"] == 50
     assert all(b["frames"] <= 100 for m in saved["buildings"].values() for b in m)
     with open(out / "table3.csv") as f:
         assert [float(r["CR"]) for r in csv.DictReader(f)] == [r["CR"] for r in res["rows"]]
     assert "| Nearest Frontier |" in (out / "table3.md").read_text()
-    for name in files - {"table3.md", "table3.csv", "table3.json"}:
+    for name in files - {"table3.md", "table3.csv", "table3.json", "decisions-nearest-frontier-1.mcap"}:
         img = cv2.imread(str(out / name))
         assert img is not None and min(img.shape[:2]) > 50, name
     for bad, says in ((["--meshes", str(folder), "--preset", "small"], "--preset is not used with --meshes"),

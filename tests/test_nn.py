@@ -201,7 +201,7 @@ def test_lite2d_tokens_at_paper_size():
 
 @pytest.mark.parametrize("name,L", [(n, L) for n in sorted(pol.POLICIES) for L in (48, 240)
                                     if not (n in ("lite2d_state_std", "lite2d_mixture", "lite2d_global",
-                                             "lite2d_frontier_mixture") and L == 240)])
+                                             "lite2d_frontier_mixture", "lite2d_frontier_patches") and L == 240)])
 def test_policies_run(name, L):    # these change only the head: L=240 as lite2d's
     model = policy(name, L)
     rng = np.random.default_rng(8)
@@ -234,6 +234,32 @@ def test_frontier_input_reads_the_frontier_edges_of_both_beliefs():
                                rtol=1e-5, atol=1e-6)
     ten[8:] = 0
     assert not np.allclose(feats, jax.jit(pol.Lite2D._features_of)(model.cnn, jnp.asarray(ten)), atol=1e-4)
+
+
+def test_frontier_patches_choose_only_patches_with_a_frontier():
+    """lite2d_frontier_patches: the mean goal and every sampled patch hold a frontier edge cell of
+    the local belief (envs.reference.frontier_edges, per 16 x 16 patch); without a frontier in the
+    local map its logits are lite2d_frontier_mixture's with the same weights (nothing masked)."""
+    from envs import reference
+    from envs.sensor import EXPLORED, OBSTACLE
+    L, P = 48, 3
+    model = policy("lite2d_frontier_patches", L)
+    unmasked = dataclasses.replace(model, frontier_patches=False)
+    rng = np.random.default_rng(12)
+    for trial in range(4):
+        maps = np.zeros((8, L, L), np.uint8)
+        r, c = rng.integers(0, L - 12, 2)
+        maps[1, r:r + 12, c:c + 12] = 1          # one explored room: frontiers on its border only
+        maps[0, r:r + 12, c] = 1                  # its west wall
+        edges = reference.frontier_edges(maps[1] * EXPLORED | maps[0] * OBSTACLE)
+        has = edges.reshape(P, L // P, P, L // P).any((1, 3)).reshape(-1)
+        assert 0 < has.sum() < P * P
+        head = np.asarray(model(jnp.asarray(maps), jnp.int32(trial))[0])
+        assert has[np.argmax(head)]
+        k = jax.random.categorical(jax.random.PRNGKey(trial), jnp.asarray(head), shape=(256,))
+        assert has[np.asarray(k)].all()
+    empty = jnp.zeros((8, L, L), jnp.uint8)
+    np.testing.assert_array_equal(model(empty, jnp.int32(0))[0], unmasked(empty, jnp.int32(0))[0])
 
 
 def test_vmap_equals_per_example():
