@@ -29,7 +29,7 @@ import numpy as np
 from jax.extend.core import ClosedJaxpr, Jaxpr, Literal
 
 from envs.world import ORIENTATION_BINS
-from lite_jax import checkpoint
+from lite_jax import checkpoint, nn
 from lite_jax.bundle import BUNDLE_JSON, ONNX, WEIGHTS, save_bundle
 from lite_jax.policies import N_CHANNELS, goal_distribution, make_policy
 
@@ -356,9 +356,13 @@ def primitives(policy, L):
 
 def _jaxpr(policy, L):
     B, = jax.export.symbolic_shape("B")
-    return jax.make_jaxpr(lambda p, maps, orientation: jax.vmap(p)(maps, orientation))(
-        policy, jax.ShapeDtypeStruct((B, N_CHANNELS, L, L), jnp.uint8),
-        jax.ShapeDtypeStruct((B,), jnp.int32))
+    was, nn.CONV_AS_MATMUL = nn.CONV_AS_MATMUL, False   # ONNX's Conv, not its CPU im2col
+    try:
+        return jax.make_jaxpr(lambda p, maps, orientation: jax.vmap(p)(maps, orientation))(
+            policy, jax.ShapeDtypeStruct((B, N_CHANNELS, L, L), jnp.uint8),
+            jax.ShapeDtypeStruct((B,), jnp.int32))
+    finally:
+        nn.CONV_AS_MATMUL = was
 
 
 def to_onnx(policy, L, name="policy"):

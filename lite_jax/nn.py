@@ -73,6 +73,9 @@ class Linear:
         return x @ self.weight + self.bias
 
 
+CONV_AS_MATMUL = None   # Conv2d as im2col + matmul: None on the CPU backend only; True / False: always / never
+
+
 @pytree_dataclass
 class Conv2d:
     weight: jax.Array  # [k, k, c_in, c_out] (HWIO)
@@ -87,10 +90,19 @@ class Conv2d:
         return Conv2d(w, jnp.zeros((c_out,), jnp.float32), stride, padding)
 
     def __call__(self, x):  # [H, W, c_in] -> [H', W', c_out], H' = (H + 2p - k) // s + 1
-        p = self.padding
-        y = jax.lax.conv_general_dilated(
-            x[None].astype(self.weight.dtype), self.weight, (self.stride, self.stride),
-            [(p, p), (p, p)], dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        p, s = self.padding, self.stride
+        x = x.astype(self.weight.dtype)
+        if CONV_AS_MATMUL is None and jax.default_backend() == "cpu" or CONV_AS_MATMUL:
+            # im2col: the k^2 shifted strided views side by side, one matmul. XLA's CPU convolution
+            # gradient is ~30x slower inside a while loop (PPO's epochs and minibatches), this not
+            k = self.weight.shape[0]
+            H, W = ((n + 2 * p - k) // s + 1 for n in x.shape[:2])
+            xp = jnp.pad(x, ((p, p), (p, p), (0, 0)))
+            cols = jnp.concatenate([xp[i:i + s * (H - 1) + 1:s, j:j + s * (W - 1) + 1:s]
+                                    for i in range(k) for j in range(k)], -1)
+            return cols @ self.weight.reshape(-1, self.weight.shape[-1]) + self.bias
+        y = jax.lax.conv_general_dilated(x[None], self.weight, (s, s), [(p, p), (p, p)],
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
         return y[0] + self.bias
 
 

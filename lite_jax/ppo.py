@@ -158,8 +158,6 @@ def make_update(world, optimiser, cfg, mesh=None):
     if cfg.num_envs % n_dev:
         raise ValueError(f"PPOConfig.num_envs: {cfg.num_envs} envs do not split over {n_dev} devices")
     n_local = cfg.num_envs // n_dev
-    # XLA's CPU backend runs convolution gradients inside a while loop ~30x slower: unroll there
-    unroll = jax.default_backend() == "cpu"
 
     def pmean(x):
         return x if axis is None else jax.lax.pmean(x, axis)
@@ -289,11 +287,11 @@ def make_update(world, optimiser, cfg, mesh=None):
                 (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(policy, batch, imitate_coef)
                 policy, opt_state = optimiser.update(pmean(grads), opt_state, policy)
                 return (policy, opt_state), aux
-            return jax.lax.scan(minibatch, (policy, opt_state), mbs, unroll=unroll)
+            return jax.lax.scan(minibatch, (policy, opt_state), mbs)
 
         key, k_epochs = jax.random.split(key)
         (policy, opt_state), aux = jax.lax.scan(epoch, (ts.policy, ts.opt_state),
-                                                jax.random.split(k_epochs, cfg.epochs), unroll=unroll)
+                                                jax.random.split(k_epochs, cfg.epochs))
         frames = ts.frames + cfg.num_envs * T * world.config.frames_per_goal
         done = traj["done"]
         n_done = psum(done.sum())
