@@ -307,7 +307,8 @@ def main(argv=None):
         return
     policy = ts.policy if mesh is None else jax.tree.map(jnp.asarray, host_copy(ts.policy))
     final = held_out_check(world, tc, pc, policy, k_eval, initial=policy0)
-    final.update(frames=int(ts.frames), seconds=time.perf_counter() - t_main, **curve_tenths(log.path))
+    episode_its = -(-wc.decisions_per_episode // pc.num_steps)
+    final.update(frames=int(ts.frames), seconds=time.perf_counter() - t_main, **curve_tenths(log.path, episode_its))
     text = json.dumps(final, indent=2).encode()
     checkpoint.atomic_write(os.path.join(run_dir, "final.json"), lambda f: f.write(text))
     role = f" as {pc.fallback_for}'s fallback" if pc.fallback_for else ""
@@ -322,14 +323,16 @@ def main(argv=None):
           f"      python -m lite_jax.export {run_dir} BUNDLE   # export it for the runtime (ONNX included)")
 
 
-def curve_tenths(metrics_path):
+def curve_tenths(metrics_path, episode_iterations=1):
     """Mean CR of the episodes that ended over the first and the last tenth of a run's iterations
-    (metrics.jsonl), each episode counted once (an iteration's mean weighted by its episodes)."""
+    (metrics.jsonl), each episode counted once (an iteration's mean weighted by its episodes). A
+    tenth spans at least ``episode_iterations`` (the iterations one whole episode takes): before
+    the first episodes reach their time limit only quick successes end."""
     with open(metrics_path) as f:
         rows = [json.loads(line) for line in f]
     cr = np.array([r["episode_coverage"] for r in rows], np.float64)
     n = np.array([r["episodes"] for r in rows], np.float64)
-    k = max(len(rows) // 10, 1)
+    k = max(len(rows) // 10, episode_iterations, 1)
 
     def mean(sl):
         w = n[sl] * np.isfinite(cr[sl])

@@ -74,6 +74,14 @@ def frontier_edges(belief):
     return out
 
 
+def patches_with_edges(belief, P):
+    """1.0 for each of the P x P patches (row-major) holding a frontier edge cell; all 1 if none."""
+    e = frontier_edges(belief)
+    n = belief.shape[0] // P
+    has = np.array([e[i * n:(i + 1) * n, j * n:(j + 1) * n].any() for i in range(P) for j in range(P)], np.float32)
+    return has if has.any() else np.ones(P * P, np.float32)
+
+
 def frontier_components(mask):
     """The 8-connected components of ``mask`` (flood fill): lists of (row, col), in the order of
     their first cell in row-major order."""

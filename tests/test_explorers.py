@@ -446,3 +446,24 @@ def test_oracle_frontier_matches_numpy(reveal_m, path_offset_m):
     goals = np.asarray(choose(key, obs, state, params))
     np.testing.assert_array_equal(goals[:-1], goal[:-1])
     np.testing.assert_array_equal(goals[-1], np.asarray(global_frontier_goal(world)(key, obs))[-1])
+
+
+def test_random_frontier_patch_picks_uniformly_among_the_patches_with_a_frontier():
+    """lite2d_frontier_patches' control: the centre of a random 16 x 16 patch holding a frontier
+    edge cell (envs.reference.patches_with_edges), each such patch about equally often."""
+    from types import SimpleNamespace
+
+    from lite_jax.explorers import random_frontier_patch
+    world = World(WorldConfig(L=80, M=240))
+    maps = np.zeros((1, 8, 80, 80), np.uint8)
+    maps[0, 1, 30:50, 30:50] = 1                          # one explored square: its border is frontier
+    belief = maps[0, 1] * EXPLORED | maps[0, 0] * OBSTACLE
+    allowed = ref.patches_with_edges(belief, 5)
+    assert allowed.sum() == 8                               # the ring round the centre patch
+    obs = SimpleNamespace(maps=jnp.asarray(np.repeat(maps, 400, 0)), orientation=jnp.zeros(400, jnp.int32))
+    goals = np.asarray(jax.jit(random_frontier_patch(world))(jax.random.PRNGKey(0), obs))
+    col, row = (goals // 16).astype(int).T
+    assert np.allclose(goals % 16, 8.0)                    # patch centres
+    counts = np.bincount(row * 5 + col, minlength=25)
+    assert set(np.nonzero(counts)[0]) == set(np.nonzero(allowed)[0])
+    assert counts[allowed > 0].min() > 400 / 8 / 2         # none starved (expected 50 each)

@@ -77,6 +77,12 @@ def test_frontiers_and_goal_distance_match_numpy(seed):
         d_ref = ref.goal_frontier_distance(b, goal, 20)
         assert (np.isinf(d) and np.isinf(d_ref)) or abs(d - d_ref) < 1e-4
         assert frontier.frontier_reward(d, 10.0, 20.0) == pytest.approx(ref.frontier_reward(d_ref, 10.0, 20.0))
+    # the patches lite2d_frontier_patches may choose (4 x 4 patches of 16 cells), and a map with no frontier
+    for belief in (b, np.full_like(b, sensor.EXPLORED)):
+        got = frontier.patches_with_edges(jnp.asarray(belief & sensor.EXPLORED) > 0,
+                                          jnp.asarray(belief & sensor.OBSTACLE) > 0, 4)
+        np.testing.assert_array_equal(got, ref.patches_with_edges(belief, 4))
+    assert 0 < ref.patches_with_edges(b, 4).sum() and ref.patches_with_edges(np.full_like(b, 1), 4).sum() == 16
 
 
 def test_frontier_reward_is_the_papers_piecewise_function():

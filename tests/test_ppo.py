@@ -384,7 +384,8 @@ def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path):
 
 def test_the_curve_counts_each_ended_episode_once(tmp_path):
     """final.json's first / last tenth: an iteration where one quick success ended weighs one
-    episode, not as much as one where sixteen did (early iterations end only successes)."""
+    episode, not as much as one where sixteen did (early iterations end only successes), and a
+    tenth spans at least the iterations of one episode."""
     import train
     rows = [(0, float("nan")), (1, 0.96), (16, 0.72)] + [(4, 0.8)] * 27 + [(8, 0.9), (2, 0.6), (6, 0.85)]
     (tmp_path / "m.jsonl").write_text("".join(json.dumps({"episodes": e, "episode_coverage": c}) + "\n"
@@ -392,6 +393,9 @@ def test_the_curve_counts_each_ended_episode_once(tmp_path):
     t = train.curve_tenths(str(tmp_path / "m.jsonl"))   # 33 iterations: tenths of 3
     np.testing.assert_allclose(t["episode_coverage_first_tenth"], (0.96 + 16 * 0.72) / 17)
     np.testing.assert_allclose(t["episode_coverage_last_tenth"], (8 * 0.9 + 2 * 0.6 + 6 * 0.85) / 16)
+    t = train.curve_tenths(str(tmp_path / "m.jsonl"), 4)   # an episode takes 4 iterations
+    np.testing.assert_allclose(t["episode_coverage_first_tenth"], (0.96 + 16 * 0.72 + 4 * 0.8) / 21)
+    np.testing.assert_allclose(t["episode_coverage_last_tenth"], (4 * 0.8 + 8 * 0.9 + 2 * 0.6 + 6 * 0.85) / 20)
 
 
 def test_annealed_goal_std_schedule_and_its_errors():
