@@ -59,7 +59,9 @@ from lite_jax.explorers import (BASELINES, EXPERTS, ORACLE_PATH_OFFSET_M, ORACLE
                                 baseline, check_oracle_constants, oracle_label)
 from lite_jax.multifloor import (SENSING, MultiFloorWorld, depth_scenes, generate_buildings, run_building_episodes,
                                  topology_for)
-from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
+from lite_jax.goal_rule import add_goal_rule_flags, goal_rule_from_flags, learned_goals
+from lite_jax.ppo import make_mesh
+from lite_jax.rollout import record_episodes
 
 POLICY_LABELS = {"lite2d": "LITE-2D", "lite2d_mixture": "LITE-2D (mixture head)",
                  "lite2d_no_attention": "LITE-2D w.o. Attention",
@@ -79,7 +81,7 @@ class Checkpoint:
     policy: object
     world: WorldConfig
     preset: str
-    rules: dict        # {"floor" | "building": rollout.GoalRule}: how its goals are read by default
+    rules: dict        # {"floor" | "building": goal_rule.GoalRule}: how its goals are read by default
     name: str = ""     # the policy (lite_jax.policies.POLICIES)
 
     @property
@@ -413,7 +415,7 @@ def multi_floor(a, argv, methods, checkpoints, over, seeds, t_start):
 
 
 def learned_methods(checkpoints, rule, setting):
-    """(label, make) of each checkpoint's policy, its goals read by ``rule`` (a rollout.GoalRule:
+    """(label, make) of each checkpoint's policy, its goals read by ``rule`` (a goal_rule.GoalRule:
     the flags') or, where None, by the checkpoint's own rule for ``setting`` ("floor", "building")."""
     return [(c.label + r.label(), lambda world, c=c, r=r: learned_goals(c.policy, world, r))
             for c in checkpoints for r in [rule or c.rules[setting]]]
@@ -580,12 +582,10 @@ def main(argv=None):
         print(f"{ds.name}: {ds.params.num_floors} floors ({ds.source}), L={c.L} M={c.M}, "
               f"{c.episode_frames}-frame episodes, seeds {a.seeds}")
 
-    mesh = None
-    if a.devices != 1:
-        devs = jax.devices()
-        if a.devices > len(devs):
-            fail(f"--devices {a.devices}: only {len(devs)} present")
-        mesh = jax.sharding.Mesh(np.array(devs[:a.devices or len(devs)]), ("data",))
+    try:
+        mesh = make_mesh(a.devices, "--devices") if a.devices != 1 else None
+    except ValueError as e:
+        fail(e)
     rows, curves, speed, videos, traces = sweep(methods, datasets, seeds, a.video, mesh, a.goal_trace)
 
     out = a.out or os.path.join("runs", "eval-" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))

@@ -32,7 +32,7 @@ from envs.world import ORIENTATION_BINS, trained_world
 from lite_jax import checkpoint
 from lite_jax.nn import param_count
 from lite_jax.policies import N_CHANNELS, POLICIES, PatchMixture, goal_distribution, make_policy
-from lite_jax.rollout import GoalRule
+from lite_jax.goal_rule import GoalRule
 
 FORMAT = "lite-jax-bundle"
 FORMAT_VERSION = 1          # bump on any change a version-1 reader would misread
@@ -350,7 +350,7 @@ SETTINGS = ("floor", "building")   # a 2D floor (eval.py), a building's topology
 
 
 def goal_rules(spec, where):
-    """{setting: rollout.GoalRule} of a bundle's optional "inference" section ({"floor": {...},
+    """{setting: goal_rule.GoalRule} of a bundle's optional "inference" section ({"floor": {...},
     "building": {...}, "chosen_on": "how it was chosen"}; a setting left out: as in training)."""
     inference = spec.get("inference", {})
     if not isinstance(inference, dict):
@@ -366,11 +366,10 @@ def goal_rules(spec, where):
 
 
 def trained_rule(config):
-    """The GoalRule a train.py run's policy was trained with (its ppo section's snap, fallback)."""
+    """The GoalRule a train.py run's policy was trained with (``PPOConfig.goal_rule`` of its saved
+    ppo section)."""
     ppo = config.get("ppo", {})
-    bias = ppo.get("snap_bias", -1.0)
-    return GoalRule(snap=bool(ppo.get("snap", False)), snap_bias=None if bias < 0 else float(bias),
-                    fallback_for=ppo.get("fallback_for", ""))
+    return GoalRule.of_training(ppo.get("snap", False), ppo.get("snap_bias", -1.0), ppo.get("fallback_for", ""))
 
 
 def load_any(path):

@@ -79,19 +79,32 @@ def snap_goals(world, bias=None):
     return lambda goals, maps: cell(goals, maps)[0]
 
 
-def frontier_snap(choose, world, bias=None, global_fallback=False):
-    """``choose`` through ``snap_goals``; with ``global_fallback``, a goal with no frontier to snap
-    to in the local map becomes ``global_frontier_goal``'s (else it stays). Not the paper's
-    LITE-2D: a post-process measured in RESULTS.md (the learned goals land metres from a frontier)."""
+def snap_to_frontiers(world, bias=None, global_fallback=False):
+    """``(key, goals [B, 2], obs) -> goals`` through ``snap_goals``; with ``global_fallback``, a goal
+    with no frontier to snap to in the local map becomes ``global_frontier_goal``'s (drawn with
+    ``key``; else it stays, and ``key`` is unused)."""
     if not global_fallback:
         snap = snap_goals(world, bias)
-        return lambda key, obs: snap(choose(key, obs), obs.maps)
+        return lambda key, goals, obs: snap(goals, obs.maps)
     cell, elsewhere = jax.vmap(frontier_cell(world, bias)), global_frontier_goal(world)
+
+    def snapped(key, goals, obs):
+        goal, found = cell(goals, obs.maps)
+        return jnp.where(found[:, None], goal, elsewhere(key, obs))
+    return snapped
+
+
+def frontier_snap(choose, world, bias=None, global_fallback=False):
+    """``choose`` through ``snap_to_frontiers`` (with ``global_fallback`` its key split in two, the
+    first for ``choose``). Not the paper's LITE-2D: a post-process measured in RESULTS.md (the
+    learned goals land metres from a frontier)."""
+    snap = snap_to_frontiers(world, bias, global_fallback)
+    if not global_fallback:
+        return lambda key, obs: snap(None, choose(key, obs), obs)
 
     def snapped(key, obs):
         k_goal, k_fallback = jax.random.split(key)
-        goal, found = cell(choose(k_goal, obs), obs.maps)
-        return jnp.where(found[:, None], goal, elsewhere(k_fallback, obs))
+        return snap(k_fallback, choose(k_goal, obs), obs)
     return snapped
 
 
@@ -376,8 +389,15 @@ def rh_nbv(world, n_nodes=32, step_m=1.0, lam=0.5, n_rays=36):
     return choose
 
 
+def random_goals(L):
+    """The random-goal explorer: the floor of every table."""
+    def choose(key, obs):
+        B = obs.orientation.shape[0]
+        return jax.random.uniform(key, (B, 2), minval=0, maxval=L)
+    return choose
+
+
 def _random(world):
-    from lite_jax.rollout import random_goals
     return random_goals(world.config.L)
 
 

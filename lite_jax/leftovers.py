@@ -82,7 +82,8 @@ def decision_kinds(gain, frontier_gap, expert_range, left, ends, gain_m2=0.5, re
 def main(argv=None):
     from lite_jax.bundle import load_any
     from lite_jax.explorers import BASELINES, baseline, nearest_frontier_target
-    from lite_jax.rollout import add_goal_rule_flags, goal_rule_from_flags, learned_goals, record_episodes
+    from lite_jax.goal_rule import add_goal_rule_flags, goal_rule_from_flags, learned_goals
+    from lite_jax.rollout import record_episodes
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a bundle or train.py run directory (repeatable)")

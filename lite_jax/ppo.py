@@ -10,9 +10,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.pytree import pytree_dataclass
 from lite_jax import explorers
+from lite_jax.goal_rule import GoalRule, read_goals
 from lite_jax.policies import goal_action, goal_distribution
 
 
@@ -93,6 +95,11 @@ class PPOConfig:
         if not self.snap_bias < float("inf"):
             raise ValueError(f"PPOConfig.snap_bias: expected a finite number (>= 0: the bias; < 0: none), "
                              f"got {self.snap_bias}")
+
+    @property
+    def goal_rule(self):
+        """The GoalRule training reads its goals by (snap, snap_bias, fallback_for)."""
+        return GoalRule.of_training(self.snap, self.snap_bias, self.fallback_for)
 
 
 @pytree_dataclass
@@ -186,13 +193,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             target = jax.vmap(explorers.PRIVILEGED_EXPERTS[cfg.imitate](world, **kw), (0, 0, None))
             expert = lambda obs, state, params: target(obs.maps, state, params)
 
-    fallback_for = None
-    if cfg.fallback_for:
-        fallback_for = jax.vmap(explorers.EXPERTS[cfg.fallback_for](world))
-
-    snap = None
-    if cfg.snap or cfg.snap_bias >= 0:
-        snap = explorers.snap_goals(world, cfg.snap_bias if cfg.snap_bias >= 0 else None)
+    read = read_goals(cfg.goal_rule, world)   # the trained rule: snap and fallback_for, as outside training
 
     def rollout(ts, env_params):
         def step(carry, _):
@@ -202,12 +203,7 @@ def make_update(world, optimiser, cfg, mesh=None):
             dist = goal_distribution(ts.policy)
             u = jax.vmap(dist.sample)(env_keys(k_act), head, log_std)
             logp = dist.log_prob(head, log_std, u)
-            goal = goal_action(ts.policy, u, obs, world.config)
-            if snap is not None:
-                goal = snap(goal, obs.maps)
-            if fallback_for is not None:   # the expert's goal where it finds one; the policy's elsewhere
-                g, found = fallback_for(obs.maps)
-                goal = jnp.where(found[:, None], g, goal)
+            goal, own = read(None, goal_action(ts.policy, u, obs, world.config), obs)
             taught = {}
             if expert is not None:   # the expert's goal as a pre-squash sample, where it finds one
                 g, taught["expert_found"] = expert(obs, env_state, env_params)
@@ -223,8 +219,8 @@ def make_update(world, optimiser, cfg, mesh=None):
                       truncated=truncated, success=info["success"], goal_std=jnp.exp(log_std).mean(-1),
                       coverage=info["coverage_ratio"], goal_dist=jnp.linalg.norm(goal - L / 2, axis=-1))
             tr.update({k: info[k] for k in ("r_g", "r_f") if k in info})
-            if fallback_for is not None:
-                tr["own"] = ~found
+            if cfg.fallback_for:
+                tr["own"] = own
             return (env_state, obs2, final_obs, key), tr
         (env_state, obs, final_obs, key), traj = jax.lax.scan(
             step, (ts.env_state, ts.obs, ts.obs, ts.key), None, T)
@@ -271,7 +267,7 @@ def make_update(world, optimiser, cfg, mesh=None):
                                  "cannot imitate them")
             data.update(u_expert=traj["u_expert"], expert_found=traj["expert_found"])
             imitate_coef = cfg.imitate_coef * jnp.clip(1.0 - ts.frames / float(cfg.imitate_frames), 0.0, 1.0)
-        if fallback_for is not None:
+        if cfg.fallback_for:
             data.update(own=traj["own"].astype(jnp.float32))
 
         def epoch(carry, k):
@@ -298,7 +294,7 @@ def make_update(world, optimiser, cfg, mesh=None):
         metrics = {k: pmean(v.mean()) for k, v in aux.items()}
         if expert is not None:
             metrics.update(imitate_coef=imitate_coef, expert_found=pmean(traj["expert_found"].mean()))
-        if fallback_for is not None:   # the share of decisions that were the policy's
+        if cfg.fallback_for:   # the share of decisions that were the policy's
             metrics.update(own_decisions=pmean(traj["own"].mean()))
         # goal_std: the pre-squash std the rollout's goals were sampled with
         metrics.update({k: pmean(traj[k].mean()) for k in ("reward", "r_g", "r_f", "goal_dist", "goal_std")
@@ -317,6 +313,15 @@ def make_update(world, optimiser, cfg, mesh=None):
     envs, rep = P("data"), P()
     spec = TrainState(policy=rep, opt_state=rep, env_state=envs, obs=envs, key=rep, frames=rep)
     return jax.shard_map(update, mesh=mesh, in_specs=(spec, rep), out_specs=(spec, rep), check_vma=False)
+
+
+def make_mesh(n, what):
+    """A 1-D "data" mesh over the first n devices (all of them, over every host, for n = 0): the
+    env axis of training and of evaluation; ValueError naming ``what`` where fewer are present."""
+    devices = jax.devices()
+    if n > len(devices):
+        raise ValueError(f"{what}: {n} devices asked for, {len(devices)} present")
+    return jax.sharding.Mesh(np.array(devices[:n or len(devices)]), ("data",))
 
 
 def shard_train_state(ts, mesh):

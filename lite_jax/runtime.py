@@ -51,7 +51,7 @@ from envs.semantic_map import depth_to_points, free_ray_length
 from envs.world import WorldConfig, trained_world
 from lite_jax.explorers import BASELINES
 from lite_jax.multifloor import MultiFloorWorld, cell_pose, topology_for, world_xy
-from lite_jax.rollout import AS_TRAINED, GoalRule, add_goal_rule_flags, goal_rule_from_flags, learned_goals
+from lite_jax.goal_rule import AS_TRAINED, GoalRule, add_goal_rule_flags, goal_rule_from_flags, learned_goals
 from lite_jax.topology import STATES
 
 log = logging.getLogger("lite_jax.runtime")
@@ -118,7 +118,7 @@ class Explorer:
     frame, LABEL_STAIR where a stair is: the simulator's semantic sensor), "geometric"
     (``lite_jax.stairs.GeometricStairs`` on the depth point cloud), "yolo:PATH.onnx" (the paper's
     YOLO11-seg, needs ``rgb``), "none", or an object with ``detect(frame) -> (masks, scores)``.
-    ``rule``: how a learned policy's goals are read (``rollout.GoalRule``: the sampling std, a
+    ``rule``: how a learned policy's goals are read (``goal_rule.GoalRule``: the sampling std, a
     frontier snap, an expert it is the fallback of; ``from_bundle``: the bundle's "building" rule).
     ``max_frames``: the episode's frame budget; ``floor_budget``: ExploringFloor frames on one floor
     before it counts as explored (default: the world's ``episode_frames``)."""
@@ -128,7 +128,7 @@ class Explorer:
                  origin=None, rule=AS_TRAINED, seed=0,
                  topology_config=None, max_frames=2 ** 30, floor_budget=None, jump_m=1.0, depth_scale=1.0):
         if not isinstance(rule, GoalRule):
-            raise ValueError(f"Explorer: rule {rule!r}: expected a lite_jax.rollout.GoalRule")
+            raise ValueError(f"Explorer: rule {rule!r}: expected a lite_jax.goal_rule.GoalRule")
         self.rule = rule
         if floor_budget is not None:      # ExploringFloor frames on one floor (default: the episode's)
             if not (isinstance(floor_budget, (int, np.integer)) and floor_budget > 0):

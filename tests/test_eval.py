@@ -15,7 +15,8 @@ from envs import floor as fl
 from envs.sensor import EXPLORED
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax import report
-from lite_jax.rollout import random_goals, run_episodes
+from lite_jax.explorers import random_goals
+from lite_jax.rollout import run_episodes
 
 TINY = WorldConfig(L=48, M=96, episode_frames=100)       # 4 decisions
 SWEPT = ("random", "nearest_frontier", "rh_nbv")
@@ -382,7 +383,7 @@ def test_goal_std_scale_scales_the_pre_squash_noise():
     np.testing.assert_allclose(u[0.0], mean, atol=1e-4)
     np.testing.assert_allclose(u[0.5] - mean, 0.5 * (u[1.0] - mean), atol=1e-3)
     assert np.abs(u[1.0] - mean).max() > 0.1                             # the noise is there
-    from lite_jax.rollout import GoalRule
+    from lite_jax.goal_rule import GoalRule
     assert GoalRule(0.0).label() == " (mean goal)" and GoalRule(0.5).label() == " (goal std x0.5)"
     assert GoalRule().label() == ""
 
@@ -462,7 +463,7 @@ def test_a_bundles_own_rule_reads_its_goals_unless_flags_replace_it(tmp_path):
     import dataclasses
     from lite_jax.bundle import BUNDLE_JSON, save_bundle
     from lite_jax.policies import make_policy
-    from lite_jax.rollout import GoalRule
+    from lite_jax.goal_rule import GoalRule
     world = dataclasses.replace(TINY, episode_frames=50, n_rays=32)
     meta = {"policy": "lite2d", "iteration": 1, "frames": 1,
             "config": {"world": dataclasses.asdict(world), "ppo": {}, "train": {"preset": "small"}}}

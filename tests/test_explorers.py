@@ -9,7 +9,8 @@ from envs import reference as ref
 from envs.sensor import EXPLORED, OBSTACLE
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax.explorers import nearest_frontier, oracle_frontier, random_frontier, rh_nbv, utility_frontier
-from lite_jax.rollout import random_goals, run_episodes
+from lite_jax.explorers import random_goals
+from lite_jax.rollout import run_episodes
 
 
 def corridor_floor():
@@ -244,7 +245,8 @@ def test_a_policy_as_nearest_frontiers_fallback_chooses_only_where_it_finds_no_t
     Frontier's target where it finds one (env 1), the policy's own goal where not (env 0)."""
     from lite_jax.explorers import nearest_frontier_target
     from lite_jax.policies import make_policy
-    from lite_jax.rollout import GoalRule, learned_goals, policy_goals
+    from lite_jax.goal_rule import GoalRule, learned_goals
+    from lite_jax.rollout import policy_goals
     world, obs = one_with_a_frontier_one_without()
     key = jax.random.PRNGKey(0)
     policy = make_policy("lite2d", jax.random.PRNGKey(0), 40)
@@ -254,6 +256,37 @@ def test_a_policy_as_nearest_frontiers_fallback_chooses_only_where_it_finds_no_t
     assert found.tolist() == [False, True]
     np.testing.assert_array_equal(got[0], own[0])
     np.testing.assert_array_equal(got[1], np.asarray(target[1]))
+
+
+def test_one_goal_rule_reads_training_evaluation_and_saved_runs_alike():
+    """goal_rule.read_goals is the one reading of a learned goal: PPOConfig.goal_rule and a saved
+    run's rule (bundle.trained_rule) are the same GoalRule, and learned_goals equals the snap
+    (explorers.frontier_snap) followed by the expert fallback (explorers.with_fallback) composed by
+    hand, key for key, for every kind of rule."""
+    import dataclasses
+
+    from lite_jax.bundle import trained_rule
+    from lite_jax.explorers import EXPERTS, frontier_snap, with_fallback
+    from lite_jax.goal_rule import GoalRule, learned_goals
+    from lite_jax.policies import make_policy
+    from lite_jax.ppo import PPOConfig
+    from lite_jax.rollout import policy_goals
+    for fields, rule in (({}, GoalRule()), ({"snap": True}, GoalRule(snap=True)),
+                         ({"snap_bias": 0.3, "fallback_for": "nearest_frontier"},
+                          GoalRule(snap_bias=0.3, fallback_for="nearest_frontier"))):
+        cfg = PPOConfig(**fields)
+        assert cfg.goal_rule == rule == trained_rule({"ppo": dataclasses.asdict(cfg)})
+    world, obs = one_with_a_frontier_one_without()
+    policy = make_policy("lite2d", jax.random.PRNGKey(0), 40)
+    for rule in (GoalRule(goal_std_scale=0.5, snap=True), GoalRule(snap_bias=0.3, global_fallback=True),
+                 GoalRule(goal_std_scale=0.0, snap=True, global_fallback=True, fallback_for="nearest_frontier")):
+        by_hand = policy_goals(policy, world.config, rule.goal_std_scale)
+        by_hand = frontier_snap(by_hand, world, rule.snap_bias, rule.global_fallback)
+        if rule.fallback_for:
+            by_hand = with_fallback(EXPERTS[rule.fallback_for](world), world.config.L, by_hand)
+        for seed in range(3):
+            key = jax.random.PRNGKey(seed)
+            np.testing.assert_array_equal(learned_goals(policy, world, rule)(key, obs), by_hand(key, obs))
 
 
 # --- numpy references of the frontier baselines' goals ---------------------------------------------
@@ -461,7 +494,7 @@ def test_random_frontier_patch_picks_uniformly_among_the_patches_with_a_frontier
     allowed = ref.patches_with_edges(belief, 5)
     assert allowed.sum() == 8                               # the ring round the centre patch
     obs = SimpleNamespace(maps=jnp.asarray(np.repeat(maps, 400, 0)), orientation=jnp.zeros(400, jnp.int32))
-    goals = np.asarray(jax.jit(random_frontier_patch(world))(jax.random.PRNGKey(0), obs))
+    goals = np.asarray(random_frontier_patch(world)(jax.random.PRNGKey(0), obs))
     col, row = (goals // 16).astype(int).T
     assert np.allclose(goals % 16, 8.0)                    # patch centres
     counts = np.bincount(row * 5 + col, minlength=25)

@@ -16,7 +16,7 @@ from lite_jax.bundle import (BUNDLE_JSON, WEIGHTS, BundleError, load_any, load_b
                              safetensors_bytes, save_bundle)
 from lite_jax.export import RULES, TOLERANCE, main, onnx_max_abs_diff, primitives, to_onnx
 from lite_jax.policies import POLICIES, make_policy
-from lite_jax.rollout import AS_TRAINED, GoalRule
+from lite_jax.goal_rule import AS_TRAINED, GoalRule
 
 L = 32
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lite_jax import checkpoint
+from lite_jax import checkpoint, training
 from lite_jax.config import load_config
 from lite_jax.optim import adamw
 from lite_jax.policies import Lite2D, make_policy
@@ -319,16 +319,15 @@ TINY = ["world.L=48", "world.M=240", "world.episode_frames=100", "world.n_rays=3
 def test_a_bank_refresh_keeps_every_running_episode_on_its_floor():
     """train.py's refresh swaps in never-seen floors for new episodes, while each env's running
     episode keeps its true map (before, its floor id named another floor of the new bank)."""
-    import train
     cfg = load_config(None, TINY + ["ppo.num_envs=6"])
     wc, tc = cfg["world"], cfg["train"]
     world = World(wc)
-    index = train.initial_bank_index(tc, 6)
-    old = train.floor_bank(tc, world, index)
+    index = training.initial_bank_index(tc, 6)
+    old = training.floor_bank(tc, world, index)
     reset = jax.jit(jax.vmap(world.reset, (0, None)))   # one program for both banks
     _, state = reset(jax.random.split(jax.random.PRNGKey(0), 6), old)
-    new_index, slots = train.refresh_bank(tc, tc.refresh_every, index, state.floor_id)
-    new = train.floor_bank(tc, world, new_index)
+    new_index, slots = training.refresh_bank(tc, tc.refresh_every, index, state.floor_id)
+    new = training.floor_bank(tc, world, new_index)
     before = np.asarray(old.floors.cells)[np.asarray(state.floor_id)]
     np.testing.assert_array_equal(np.asarray(new.floors.cells)[slots], before)
     assert not set(new_index[:tc.floors]) & set(index[:tc.floors])   # new episodes: never-seen floors
@@ -386,14 +385,13 @@ def test_the_curve_counts_each_ended_episode_once(tmp_path):
     """final.json's first / last tenth: an iteration where one quick success ended weighs one
     episode, not as much as one where sixteen did (early iterations end only successes), and a
     tenth spans at least the iterations of one episode."""
-    import train
     rows = [(0, float("nan")), (1, 0.96), (16, 0.72)] + [(4, 0.8)] * 27 + [(8, 0.9), (2, 0.6), (6, 0.85)]
     (tmp_path / "m.jsonl").write_text("".join(json.dumps({"episodes": e, "episode_coverage": c}) + "\n"
                                               for e, c in rows))
-    t = train.curve_tenths(str(tmp_path / "m.jsonl"))   # 33 iterations: tenths of 3
+    t = training.curve_tenths(str(tmp_path / "m.jsonl"))   # 33 iterations: tenths of 3
     np.testing.assert_allclose(t["episode_coverage_first_tenth"], (0.96 + 16 * 0.72) / 17)
     np.testing.assert_allclose(t["episode_coverage_last_tenth"], (8 * 0.9 + 2 * 0.6 + 6 * 0.85) / 16)
-    t = train.curve_tenths(str(tmp_path / "m.jsonl"), 4)   # an episode takes 4 iterations
+    t = training.curve_tenths(str(tmp_path / "m.jsonl"), 4)   # an episode takes 4 iterations
     np.testing.assert_allclose(t["episode_coverage_first_tenth"], (0.96 + 16 * 0.72 + 4 * 0.8) / 21)
     np.testing.assert_allclose(t["episode_coverage_last_tenth"], (4 * 0.8 + 8 * 0.9 + 2 * 0.6 + 6 * 0.85) / 20)
 
@@ -401,11 +399,10 @@ def test_the_curve_counts_each_ended_episode_once(tmp_path):
 def test_annealed_goal_std_schedule_and_its_errors():
     """train.goal_std_final: geometric from the first iteration's std to the last's, and Adam
     leaves log_std alone (a run that follows it: the fine-tuning test below)."""
-    import train
     from lite_jax.config import TrainConfig
-    assert train.annealed_goal_std(TrainConfig(iterations=5, goal_std_final=0.5), 3, 2.0) == pytest.approx(1.0)
+    assert training.annealed_goal_std(TrainConfig(iterations=5, goal_std_final=0.5), 3, 2.0) == pytest.approx(1.0)
     policy = make_policy("lite2d", jax.random.PRNGKey(0), 48)
-    assert train.log_std_lr_scale(TrainConfig(lr=1e-4, goal_std_final=0.5))(policy).log_std == 0.0
+    assert training.log_std_lr_scale(TrainConfig(lr=1e-4, goal_std_final=0.5))(policy).log_std == 0.0
     with pytest.raises(ValueError, match="TrainConfig.log_std_lr: an annealed goal std"):
         TrainConfig(goal_std_final=0.5, log_std_lr=1e-3)
     with pytest.raises(ValueError, match=r"TrainConfig.goal_std_final: must be >= 0"):
@@ -443,7 +440,7 @@ def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_pat
     np.testing.assert_allclose(np.exp(b.log_std), 0.5, rtol=1e-6)
     assert max(float(jnp.abs(x - z).max()) for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(like))) > 0.01
     wc = WorldConfig(L=48, M=240)
-    p = train.initial_policy(TrainConfig(init_from=src, goal_std=0.25), wc, jax.random.PRNGKey(0))
+    p = training.initial_policy(TrainConfig(init_from=src, goal_std=0.25), wc, jax.random.PRNGKey(0))
     np.testing.assert_allclose(np.exp(np.asarray(p.log_std)), 0.25, rtol=1e-6)
     for x, y in zip(jax.tree.leaves(replace(p, log_std=a.log_std)), jax.tree.leaves(a)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -455,7 +452,7 @@ def test_a_run_fine_tunes_another_runs_weights_with_an_annealed_goal_std(tmp_pat
                         "trained at G=240; this run observes G=480"),
                        (TrainConfig(init_from=str(tmp_path / "none")), wc, "none does not exist")):
         with pytest.raises(ValueError, match="train.init_from: .*" + msg):
-            train.initial_policy(tc, w, jax.random.PRNGKey(0))
+            training.initial_policy(tc, w, jax.random.PRNGKey(0))
 
 
 def checkpoint_like(run_dir):
@@ -495,11 +492,10 @@ def test_every_shipped_config_loads_and_variants_inherit(tmp_path):
 
 
 def test_log_std_lr_scales_only_the_goal_std():
-    import train
     from lite_jax.config import TrainConfig
     policy = make_policy("lite2d", jax.random.PRNGKey(0), 32)
-    assert train.log_std_lr_scale(TrainConfig(lr=1e-4)) is None
-    scale = train.log_std_lr_scale(TrainConfig(lr=1e-4, log_std_lr=1e-3))(policy)
+    assert training.log_std_lr_scale(TrainConfig(lr=1e-4)) is None
+    scale = training.log_std_lr_scale(TrainConfig(lr=1e-4, log_std_lr=1e-3))(policy)
     leaves = jax.tree_util.tree_leaves(scale)
     assert len(leaves) == len(jax.tree_util.tree_leaves(policy))
     assert scale.log_std == pytest.approx(10.0) and sorted(set(leaves)) == [1.0, pytest.approx(10.0)]

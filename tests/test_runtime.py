@@ -17,7 +17,7 @@ from lite_jax import runtime
 from lite_jax.bundle import load_bundle
 from lite_jax.explorers import BASELINES
 from lite_jax.multifloor import MultiFloorWorld, depth_scenes, generate_buildings, record_episode
-from lite_jax.rollout import GoalRule
+from lite_jax.goal_rule import GoalRule
 from lite_jax.runtime import Explorer
 from lite_jax.topology import STATES
 
@@ -134,7 +134,7 @@ def test_unknown_names_are_clear_errors():
         Explorer(WORLD, "nearest")
     with pytest.raises(ValueError, match="geometric"):
         Explorer(WORLD, stairs="magic")
-    with pytest.raises(ValueError, match="Explorer: rule 0.0: expected a lite_jax.rollout.GoalRule"):
+    with pytest.raises(ValueError, match="Explorer: rule 0.0: expected a lite_jax.goal_rule.GoalRule"):
         Explorer(WORLD, rule=0.0)
 
 
@@ -143,7 +143,7 @@ def test_from_bundle_reads_goals_by_the_bundles_building_rule(tmp_path):
     import dataclasses
     from lite_jax.bundle import BUNDLE_JSON, save_bundle
     from lite_jax.policies import make_policy
-    from lite_jax.rollout import AS_TRAINED
+    from lite_jax.goal_rule import AS_TRAINED
     world = WorldConfig(L=48, M=96)
     meta = {"policy": "lite2d", "iteration": 1, "frames": 1,
             "config": {"world": dataclasses.asdict(world), "ppo": {}, "train": {}}}

@@ -85,7 +85,7 @@ from jax.sharding import Mesh
 import eval as ev
 from envs.world import EnvParams, World, WorldConfig
 from envs import floor as fl
-from lite_jax.rollout import random_goals
+from lite_jax.explorers import random_goals
 from tests.helpers import box_floor
 
 mesh = Mesh(np.array(jax.devices()), ("data",))

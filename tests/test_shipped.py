@@ -11,7 +11,8 @@ import pytest
 from envs.procedural import generate_split
 from envs.world import EnvParams, World, WorldConfig
 from lite_jax.bundle import load_bundle
-from lite_jax.rollout import policy_goals, random_goals, run_episodes
+from lite_jax.explorers import random_goals
+from lite_jax.rollout import policy_goals, run_episodes
 
 SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "lite_jax", "bundles")
 NAMES = ("lite2d", "lite2d_imitation", "ans_global", "lite2d_no_frontier", "lite2d_no_attention",
