@@ -13,10 +13,9 @@ ppo:
   epochs: 4
   minibatches: 4
   imitate: oracle_frontier
-  imitate_frames: 76800   # the whole run
+  imitate_frames: 128000  # the whole run
 train:
   policy: lite2d_mixture
   preset: small
   floors: 64
-  iterations: 24          # 16 envs x 8 decisions x 25 frames = 3,200 frames/iteration -> 76.8 k frames
-  lr: 0.001               # a run this short learns more surely at 1e-3 than at 3e-4 (README: the seeds)
+  iterations: 40          # 16 envs x 8 decisions x 25 frames = 3,200 frames/iteration -> 128 k frames
